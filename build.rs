@@ -1,0 +1,38 @@
+//! Makes `target/release/redm` run from a fresh shell with no environment variables:
+//! rpaths for LibTorch (torch-sys only rpaths its own static lib) and for the libpython of the
+//! interpreter named by PYO3_PYTHON (otherwise Debian's system libpython is picked up), and the
+//! venv's site-packages baked in so the embedded interpreter finds gymnasium.
+use std::process::Command;
+
+fn main() {
+    println!("cargo:rerun-if-env-changed=PYO3_PYTHON");
+    println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
+    if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath={lib}");
+        // libtorch_cuda is only reached through static initialisers; keep it linked when present.
+        if std::path::Path::new(&lib).join("libtorch_cuda.so").exists() {
+            println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
+            println!("cargo:rustc-link-arg=-ltorch_cuda");
+            println!("cargo:rustc-link-arg=-Wl,--as-needed");
+        }
+    }
+    pyo3_build_config::add_libpython_rpath_link_args();
+
+    let python = std::env::var("PYO3_PYTHON").unwrap_or_else(|_| "python3".into());
+    let ask = |code: &str| {
+        Command::new(&python)
+            .args(["-c", code])
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+            .unwrap_or_default()
+    };
+    let site = ask("import sysconfig; print(sysconfig.get_paths()['purelib'])");
+    // The embedded interpreter would otherwise derive its home from `python3` on PATH and may load
+    // another installation's standard library (Debian's) into this libpython.
+    let home = ask("import sys; print(sys.base_prefix)");
+    println!("cargo:rustc-env=REDM_BUILD_SITE_PACKAGES={site}");
+    println!("cargo:rustc-env=REDM_BUILD_PYTHON_HOME={home}");
+    println!("cargo:rustc-env=REDM_BUILD_PYTHON={python}");
+}

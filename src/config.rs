@@ -1,0 +1,230 @@
+//! Configuration: TOML files in `configs/`, every field defaulted (the embedded default is
+//! `Config::default()`, mirrored by `configs/default.toml`), unknown keys rejected, and repeatable
+//! `--set section.key=value` overrides applied on top. Errors name the file or override, the key,
+//! and what was expected.
+
+use crate::tasks::Task;
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Everything a run needs, one section per concern.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub run: RunConfig,
+    pub eval: EvalConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Task name (`redm envs` lists them).
+    pub task: Task,
+    /// Parameter of the real environment (gravity scale, coef, dt); absent: the stock value.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub param: Option<f64>,
+    /// Seeds tch, the Rust RNGs and the environments.
+    pub seed: u64,
+    /// `cpu`, `cuda`, `cuda:N` or `auto`.
+    pub device: String,
+    /// Intra-op threads for LibTorch; 0 = all cores. Interop threads are fixed to 1.
+    pub threads: usize,
+    /// Root of the run directories: `<runs_dir>/<task>/<algo>/<UTC time>_s<seed>/`.
+    pub runs_dir: PathBuf,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            task: Task::InvertedPendulum,
+            param: None,
+            seed: 0,
+            device: "cpu".into(),
+            threads: 2,
+            runs_dir: PathBuf::from("runs"),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Episodes per evaluation.
+    pub episodes: usize,
+    /// `random`, or a policy file / run directory.
+    pub policy: String,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig { episodes: 10, policy: "random".into() }
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config { run: RunConfig::default(), eval: EvalConfig::default() }
+    }
+}
+
+/// One override of a config key, remembering where it came from for error messages.
+#[derive(Clone, Debug)]
+pub struct Override {
+    /// `section.key=value`; the value in TOML syntax, or a bare string.
+    pub assignment: String,
+    /// `--set run.seed=3`, `--task cartpole`, ...
+    pub origin: String,
+}
+
+impl Override {
+    /// From `--set section.key=value`.
+    pub fn set(assignment: &str) -> Override {
+        Override { assignment: assignment.to_string(), origin: format!("--set {assignment}") }
+    }
+
+    /// From a dedicated flag such as `--task` that stands for `key`.
+    pub fn flag(flag: &str, key: &str, value: impl Into<toml::Value>) -> Override {
+        let value: toml::Value = value.into();
+        let shown = value.as_str().map(str::to_string).unwrap_or_else(|| value.to_string());
+        Override { assignment: format!("{key}={value}"), origin: format!("--{flag} {shown}") }
+    }
+}
+
+impl Config {
+    /// Loads `file` (if any), applies `overrides` in order and validates. Nothing is written.
+    pub fn load(file: Option<&Path>, overrides: &[Override]) -> Result<Config> {
+        let mut table = match file {
+            None => toml::Table::new(),
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("cannot read config file {}", path.display()))?;
+                text.parse::<toml::Table>()
+                    .map_err(|e| anyhow!("config file {}: invalid TOML: {e}", path.display()))?
+            }
+        };
+        let source = file.map(|p| format!("config file {}", p.display())).unwrap_or_else(|| "embedded default".into());
+        let mut set_keys = Vec::new();
+        for ov in overrides {
+            let key = apply_override(&mut table, ov)?;
+            set_keys.push((key, ov.origin.clone()));
+        }
+        let config: Config = serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
+            let path = e.path().to_string();
+            let origin = set_keys
+                .iter()
+                .rev()
+                .find(|(k, _)| *k == path || path.starts_with(&format!("{k}.")))
+                .map(|(_, origin)| origin.clone())
+                .unwrap_or_else(|| source.clone());
+            anyhow!("{origin}: key `{path}`: {}", e.inner().message())
+        })?;
+        config.validate().with_context(|| source.clone())?;
+        Ok(config)
+    }
+
+    fn validate(&self) -> Result<()> {
+        crate::run::parse_device(&self.run.device).context("key `run.device`")?;
+        if self.eval.episodes == 0 {
+            bail!("key `eval.episodes`: expected at least 1 episode, got 0");
+        }
+        if let Some(p) = self.run.param {
+            if !p.is_finite() || p <= 0.0 {
+                bail!("key `run.param`: expected a positive finite value, got {p}");
+            }
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string_pretty(self).context("serialising the resolved config")
+    }
+}
+
+/// Applies one `a.b.c=value` override to `table`; returns the dotted key.
+fn apply_override(table: &mut toml::Table, ov: &Override) -> Result<String> {
+    let origin = &ov.origin;
+    let (key, raw) = ov
+        .assignment
+        .split_once('=')
+        .ok_or_else(|| anyhow!("{origin}: expected `section.key=value`"))?;
+    let key = key.trim();
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) || parts.len() < 2 {
+        bail!("{origin}: expected `section.key=value`, got key `{key}`");
+    }
+    // A TOML literal if it parses as one (numbers, booleans, quoted strings, arrays), else a string.
+    let value = format!("v = {}", raw.trim())
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
+    let mut cur = table;
+    for p in &parts[..parts.len() - 1] {
+        let entry = cur.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = entry
+            .as_table_mut()
+            .ok_or_else(|| anyhow!("{origin}: `{p}` is a value, not a section"))?;
+    }
+    cur.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(key.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, text: &str) -> PathBuf {
+        let p = dir.join("c.toml");
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn shipped_default_config_is_the_embedded_default() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/default.toml");
+        assert_eq!(Config::load(Some(&path), &[]).unwrap(), Config::default());
+    }
+
+    #[test]
+    fn overrides_apply_and_parse_types() {
+        let c = Config::load(None, &[Override::set("run.seed=7"), Override::flag("task", "run.task", "acrobot"), Override::set("run.param=0.3")]).unwrap();
+        assert_eq!(c.run.seed, 7);
+        assert_eq!(c.run.task, Task::Acrobot);
+        assert_eq!(c.run.param, Some(0.3));
+    }
+
+    #[test]
+    fn unknown_key_in_file_names_file_and_key() {
+        let d = tempfile::tempdir().unwrap();
+        let p = write(d.path(), "[run]\nseeed = 3\n");
+        let err = format!("{:#}", Config::load(Some(&p), &[]).unwrap_err());
+        assert!(err.contains("c.toml") && err.contains("seeed") && err.contains("expected one of"), "{err}");
+    }
+
+    #[test]
+    fn wrong_type_names_key_and_expectation() {
+        let d = tempfile::tempdir().unwrap();
+        let p = write(d.path(), "[eval]\nepisodes = \"ten\"\n");
+        let err = format!("{:#}", Config::load(Some(&p), &[]).unwrap_err());
+        assert!(err.contains("eval.episodes") && err.contains("expected usize"), "{err}");
+    }
+
+    #[test]
+    fn bad_override_names_the_override() {
+        let err = format!("{:#}", Config::load(None, &[Override::flag("task", "run.task", "cartpole")]).unwrap_err());
+        assert!(err.contains("--task cartpole") && err.contains("unknown task"), "{err}");
+        let err = format!("{:#}", Config::load(None, &[Override::set("seed=1")]).unwrap_err());
+        assert!(err.contains("section.key=value"), "{err}");
+        let err = format!("{:#}", Config::load(None, &[Override::set("run.device=tpu")]).unwrap_err());
+        assert!(err.contains("run.device") && err.contains("tpu"), "{err}");
+    }
+
+    #[test]
+    fn resolved_config_round_trips() {
+        let c = Config::load(None, &[Override::set("run.param=1.5")]).unwrap();
+        let d = tempfile::tempdir().unwrap();
+        let p = write(d.path(), &c.to_toml().unwrap());
+        assert_eq!(Config::load(Some(&p), &[]).unwrap(), c);
+    }
+}

@@ -1,0 +1,275 @@
+//! The `redm` command line. Every subcommand resolves its config first (file, then `--set`, then
+//! dedicated flags), so a bad config exits non-zero before any run directory exists.
+
+use anyhow::{bail, Result};
+use clap::{Args, Parser, Subcommand};
+use redm::config::{Config, Override};
+use redm::eval::{evaluate, Policy};
+use redm::gym::GymEnv;
+use redm::run::{self, write_json, RunDir};
+use redm::tasks::Task;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "redm", version, about = "Policy Rehearsing (ReDM / ReDM-o): train adaptive policies on generated dynamics models")]
+struct Cli {
+    #[command(flatten)]
+    common: Common,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args)]
+struct Common {
+    /// TOML config file (see configs/); without it the embedded default is used.
+    #[arg(long, global = true, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Override a config key, e.g. `--set run.seed=3` (repeatable, applied in order after --config).
+    #[arg(long = "set", global = true, value_name = "SECTION.KEY=VALUE")]
+    set: Vec<String>,
+    /// Seed for tch, the Rust RNGs and the environments (overrides run.seed).
+    #[arg(long, global = true)]
+    seed: Option<u64>,
+    /// cpu, cuda, cuda:N or auto (overrides run.device).
+    #[arg(long, global = true)]
+    device: Option<String>,
+    /// LibTorch intra-op threads, 0 = all cores (overrides run.threads).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    /// No progress bars (they are also hidden when stderr is not a terminal).
+    #[arg(long, global = true)]
+    quiet: bool,
+}
+
+/// The task and the parameter of its real environment.
+#[derive(Args)]
+struct TaskArgs {
+    /// Task name (`redm envs` lists them); overrides run.task.
+    #[arg(long)]
+    task: Option<String>,
+    /// Parameter of the real environment (gravity scale, coef or dt); overrides run.param.
+    #[arg(long)]
+    param: Option<f64>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train ReDM (zero data) or ReDM-o (offline data) on the configured task.
+    Train {
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Continue a killed run from its last checkpoint.
+        #[arg(long, value_name = "RUN_DIR")]
+        resume: Option<PathBuf>,
+    },
+    /// Evaluate a policy in the real environment; prints mean ± std and writes eval.json.
+    Eval {
+        #[command(flatten)]
+        task: TaskArgs,
+        /// `random`, or an exported policy (policy.pt) / run directory.
+        #[arg(long)]
+        policy: Option<String>,
+        /// Number of episodes (overrides eval.episodes); episode i is seeded with seed + i.
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Also write the result JSON here.
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+    },
+    /// Export a trained policy as TorchScript (+ JSON description and safetensors weights).
+    Export {
+        /// Run directory of a finished or interrupted training run.
+        run_dir: PathBuf,
+    },
+    /// Fine-tune a rehearsed policy with a few online trajectories from the real environment.
+    Finetune {
+        /// Run directory of the rehearsed policy.
+        run_dir: PathBuf,
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Number of online episodes.
+        #[arg(long)]
+        episodes: Option<usize>,
+    },
+    /// Collect a D4RL-style HDF5 dataset in the real environment.
+    Collect {
+        #[command(flatten)]
+        task: TaskArgs,
+        /// random, medium, medium-replay, medium-expert or expert.
+        #[arg(long, default_value = "random")]
+        kind: String,
+        /// Output HDF5 file.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Reproduce one of the paper's experiments (zero-data, ablation, limited-data, mismatch, finetune).
+    Experiment {
+        /// Experiment name.
+        name: String,
+        /// Small settings that finish in minutes (pipeline check, not the score).
+        #[arg(long)]
+        quick: bool,
+    },
+    /// List the tasks, their spaces and their parameters.
+    Envs,
+    /// Benchmarks against a reference doing the same work in the same invocation.
+    Bench {
+        #[command(subcommand)]
+        which: Bench,
+    },
+}
+
+#[derive(Subcommand)]
+enum Bench {
+    /// Env steps/s through the pyo3 bridge vs a plain Python loop on the same env.
+    Bridge {
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Steps per repeat.
+        #[arg(long, default_value_t = 20000)]
+        steps: usize,
+        /// Repeats (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
+}
+
+fn overrides(common: &Common, task: Option<&TaskArgs>) -> Vec<Override> {
+    let mut o: Vec<Override> = common.set.iter().map(|s| Override::set(s)).collect();
+    if let Some(seed) = common.seed {
+        o.push(Override::flag("seed", "run.seed", seed as i64));
+    }
+    if let Some(d) = &common.device {
+        o.push(Override::flag("device", "run.device", d.as_str()));
+    }
+    if let Some(t) = common.threads {
+        o.push(Override::flag("threads", "run.threads", t as i64));
+    }
+    if let Some(t) = task {
+        if let Some(name) = &t.task {
+            o.push(Override::flag("task", "run.task", name.as_str()));
+        }
+        if let Some(p) = t.param {
+            o.push(Override::flag("param", "run.param", p));
+        }
+    }
+    o
+}
+
+fn not_yet(what: &str, issue: u32) -> Result<()> {
+    bail!("{what} is not yet implemented (tracked in issue #{issue}); set-up and configuration are done")
+}
+
+fn main() {
+    let cli = Cli::parse();
+    run::set_quiet(cli.common.quiet);
+    if let Err(e) = real_main(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn real_main(cli: Cli) -> Result<()> {
+    let common = &cli.common;
+    let task_args = match &cli.command {
+        Command::Train { task, .. } | Command::Eval { task, .. } | Command::Finetune { task, .. } => Some(task),
+        Command::Collect { task, .. } => Some(task),
+        Command::Bench { which: Bench::Bridge { task, .. } } => Some(task),
+        _ => None,
+    };
+    let mut ov = overrides(common, task_args);
+    if let Command::Eval { policy, episodes, .. } = &cli.command {
+        if let Some(p) = policy {
+            ov.push(Override::flag("policy", "eval.policy", p.as_str()));
+        }
+        if let Some(n) = episodes {
+            ov.push(Override::flag("episodes", "eval.episodes", *n as i64));
+        }
+    }
+    let config = Config::load(common.config.as_deref(), &ov)?;
+    run::setup_torch(&config)?;
+
+    match cli.command {
+        Command::Envs => {
+            print_envs();
+            Ok(())
+        }
+        Command::Eval { out, .. } => {
+            let task = config.run.task;
+            let param = config.run.param.unwrap_or(task.param().default);
+            let mut rng = run::seed_everything(config.run.seed);
+            let mut policy = match config.eval.policy.as_str() {
+                "random" => Policy::Random { act_dim: task.act_dim(), bound: task.action_bound(), rng: rand::SeedableRng::seed_from_u64(rand::Rng::random(&mut rng)) },
+                other => return not_yet(&format!("evaluating policy `{other}`"), 6),
+            };
+            // Build the env before creating the run dir: a missing venv must not leave an empty run.
+            let mut env = GymEnv::for_task(task, Some(param))?;
+            let dir = RunDir::create(&config, "eval")?;
+            let res = evaluate(&mut env, &mut policy, config.eval.episodes, config.run.seed)?;
+            println!(
+                "{} {}={} policy={}: return {:.2} ± {:.2} over {} episodes (seed {})",
+                task,
+                task.param().name,
+                param,
+                config.eval.policy,
+                res.mean,
+                res.std,
+                res.episodes,
+                config.run.seed
+            );
+            let json = serde_json::json!({
+                "task": task.name(), "env_id": task.gym_id(), "param_name": task.param().name, "param": param,
+                "policy": config.eval.policy, "seed": config.run.seed, "result": res,
+            });
+            write_json(&dir.path.join("eval.json"), &json)?;
+            if let Some(out) = out {
+                write_json(&out, &json)?;
+            }
+            println!("written to {}", dir.path.join("eval.json").display());
+            Ok(())
+        }
+        Command::Bench { which: Bench::Bridge { steps, repeats, .. } } => {
+            let task = config.run.task;
+            let mut rng = run::seed_everything(config.run.seed);
+            let dir = RunDir::create(&config, "bench-bridge")?;
+            redm::bench::bridge(task, config.run.param.unwrap_or(task.param().default), steps, repeats, &mut rng, config.run.seed, &dir)
+        }
+        Command::Train { .. } => not_yet("training (ReDM, Algorithm 4)", 4),
+        Command::Export { .. } => not_yet("TorchScript export", 6),
+        Command::Finetune { .. } => not_yet("online fine-tuning", 6),
+        Command::Collect { .. } => not_yet("dataset collection", 5),
+        Command::Experiment { name, .. } => not_yet(&format!("experiment `{name}`"), 4),
+    }
+}
+
+fn print_envs() {
+    println!(
+        "{:<18} {:<31} {:>3} {:>3} {:>7} {:>6}  {:<14} {:>7}  {}",
+        "task", "gymnasium id", "obs", "act", "|a|<=", "steps", "parameter", "default", "paper values"
+    );
+    for t in Task::ALL {
+        let p = t.param();
+        let vals: Vec<String> = p.paper_values.iter().map(|v| v.to_string()).collect();
+        println!(
+            "{:<18} {:<31} {:>3} {:>3} {:>7} {:>6}  {:<14} {:>7}  {}",
+            t.name(),
+            t.gym_id(),
+            t.obs_dim(),
+            t.act_dim(),
+            t.action_bound(),
+            t.max_episode_steps(),
+            p.name,
+            p.default,
+            vals.join(", ")
+        );
+    }
+    println!("\nParameters:");
+    for t in Task::ALL {
+        let p = t.param();
+        let reward = match t.forward_proxy() {
+            None => "exact".to_string(),
+            Some(f) => format!("exact except the forward term, proxied by obs[{}]", f.velocity_index),
+        };
+        println!("  {:<18} {} = {}; reward from task knowledge: {}", t.name(), p.name, p.meaning, reward);
+    }
+}

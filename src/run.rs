@@ -1,0 +1,223 @@
+//! Run directories, metrics files, progress bars, seeding and device/thread set-up.
+//!
+//! Layout: `<runs_dir>/<task>/<algo>/<UTC time>_s<seed>/` holding `config.toml` (the resolved
+//! config), `run.json` (seed, version, command line, start time), `metrics.jsonl` and
+//! `metrics.csv` (appended and flushed as training goes), `checkpoints/`, `export/`, `plots/`.
+
+use crate::config::Config;
+use anyhow::{anyhow, bail, Context, Result};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde_json::{Map, Value};
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use tch::Device;
+
+static QUIET: AtomicBool = AtomicBool::new(false);
+
+/// `--quiet`: no progress bars.
+pub fn set_quiet(quiet: bool) {
+    QUIET.store(quiet, Ordering::Relaxed);
+}
+
+/// A progress bar on stderr; hidden with `--quiet` or when stderr is not a terminal.
+pub fn progress(len: u64, what: &str) -> ProgressBar {
+    let target = if QUIET.load(Ordering::Relaxed) { ProgressDrawTarget::hidden() } else { ProgressDrawTarget::stderr() };
+    let bar = ProgressBar::with_draw_target(Some(len), target);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>12} [{bar:30}] {pos}/{len} {per_sec} eta {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+pub fn parse_device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "auto" => Ok(Device::cuda_if_available()),
+        "cuda" => Ok(Device::Cuda(0)),
+        other => match other.strip_prefix("cuda:").and_then(|i| i.parse::<usize>().ok()) {
+            Some(i) => Ok(Device::Cuda(i)),
+            None => bail!("unknown device `{other}`; expected cpu, cuda, cuda:N or auto"),
+        },
+    }
+}
+
+/// Sets LibTorch's thread pools (2 cores oversubscribe easily) and checks the device exists.
+pub fn setup_torch(config: &Config) -> Result<Device> {
+    let device = parse_device(&config.run.device)?;
+    let threads = if config.run.threads == 0 {
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    } else {
+        config.run.threads
+    };
+    tch::set_num_threads(threads as i32);
+    tch::set_num_interop_threads(1);
+    if let Device::Cuda(i) = device {
+        if !tch::Cuda::is_available() || i >= tch::Cuda::device_count() as usize {
+            bail!("device `{}` requested but LibTorch sees {} CUDA device(s)", config.run.device, tch::Cuda::device_count());
+        }
+    }
+    Ok(device)
+}
+
+/// Seeds tch's global generator and returns the Rust RNG for everything else; environments are
+/// seeded from the same seed at reset.
+pub fn seed_everything(seed: u64) -> StdRng {
+    tch::manual_seed(seed as i64);
+    StdRng::seed_from_u64(seed)
+}
+
+/// A run directory.
+#[derive(Clone, Debug)]
+pub struct RunDir {
+    pub path: PathBuf,
+}
+
+impl RunDir {
+    /// Creates `<runs_dir>/<task>/<algo>/<UTC time>_s<seed>/` with its sub-folders, the resolved
+    /// config and `run.json`.
+    pub fn create(config: &Config, algo: &str) -> Result<RunDir> {
+        let stamp = chrono::Utc::now().format("%Y%m%dT%H%M%SZ");
+        let parent = config.run.runs_dir.join(config.run.task.name()).join(algo);
+        let base = format!("{stamp}_s{}", config.run.seed);
+        let mut path = parent.join(&base);
+        for i in 1.. {
+            if !path.exists() {
+                break;
+            }
+            path = parent.join(format!("{base}-{i}"));
+        }
+        for sub in ["checkpoints", "export", "plots"] {
+            std::fs::create_dir_all(path.join(sub)).with_context(|| format!("creating {}", path.join(sub).display()))?;
+        }
+        std::fs::write(path.join("config.toml"), config.to_toml()?)
+            .with_context(|| format!("writing {}", path.join("config.toml").display()))?;
+        let meta = serde_json::json!({
+            "algo": algo,
+            "task": config.run.task.name(),
+            "seed": config.run.seed,
+            "redm_version": env!("CARGO_PKG_VERSION"),
+            "started_utc": chrono::Utc::now().to_rfc3339(),
+            "argv": std::env::args().collect::<Vec<_>>(),
+        });
+        write_json(&path.join("run.json"), &meta)?;
+        Ok(RunDir { path })
+    }
+
+    pub fn metrics(&self) -> Result<MetricsWriter> {
+        MetricsWriter::create(&self.path)
+    }
+}
+
+pub fn write_json(path: &Path, value: &Value) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}
+
+/// Appends metric records to `metrics.jsonl` and `metrics.csv`, flushing each record so the files
+/// are readable while the run is alive. The CSV's columns are those of the first record; keys that
+/// appear later are kept in the JSONL only.
+pub struct MetricsWriter {
+    jsonl: BufWriter<File>,
+    csv: BufWriter<File>,
+    columns: Option<Vec<String>>,
+}
+
+impl MetricsWriter {
+    pub fn create(dir: &Path) -> Result<MetricsWriter> {
+        let open = |name: &str| -> Result<BufWriter<File>> {
+            let p = dir.join(name);
+            let f = OpenOptions::new().create(true).append(true).open(&p).with_context(|| format!("opening {}", p.display()))?;
+            Ok(BufWriter::new(f))
+        };
+        let csv_path = dir.join("metrics.csv");
+        // Resuming appends to an existing CSV: recover its header instead of writing another.
+        let columns = std::fs::read_to_string(&csv_path)
+            .ok()
+            .and_then(|t| t.lines().next().map(|h| h.split(',').map(str::to_string).collect()));
+        Ok(MetricsWriter { jsonl: open("metrics.jsonl")?, csv: open("metrics.csv")?, columns })
+    }
+
+    /// Writes one record (string, number or bool values).
+    pub fn log(&mut self, record: &Map<String, Value>) -> Result<()> {
+        serde_json::to_writer(&mut self.jsonl, record)?;
+        self.jsonl.write_all(b"\n")?;
+        self.jsonl.flush()?;
+        if self.columns.is_none() {
+            let cols: Vec<String> = record.keys().cloned().collect();
+            writeln!(self.csv, "{}", cols.join(","))?;
+            self.columns = Some(cols);
+        }
+        let cols = self.columns.as_ref().ok_or_else(|| anyhow!("no CSV columns"))?;
+        let row: Vec<String> = cols
+            .iter()
+            .map(|c| match record.get(c) {
+                None | Some(Value::Null) => String::new(),
+                Some(Value::String(s)) => s.replace(',', ";"),
+                Some(v) => v.to_string(),
+            })
+            .collect();
+        writeln!(self.csv, "{}", row.join(","))?;
+        self.csv.flush()?;
+        Ok(())
+    }
+}
+
+/// Builds a metrics record: `record!{"step" => 3, "loss" => 0.1}`.
+#[macro_export]
+macro_rules! record {
+    ($($k:expr => $v:expr),* $(,)?) => {{
+        let mut m = serde_json::Map::new();
+        $( m.insert($k.to_string(), serde_json::json!($v)); )*
+        m
+    }};
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_dir_layout_and_metrics_stream() {
+        let d = tempfile::tempdir().unwrap();
+        let mut c = Config::default();
+        c.run.runs_dir = d.path().to_path_buf();
+        c.run.seed = 4;
+        let rd = RunDir::create(&c, "test").unwrap();
+        let rel = rd.path.strip_prefix(d.path()).unwrap().to_string_lossy().to_string();
+        assert!(rel.starts_with("inverted-pendulum/test/") && rel.ends_with("_s4"), "{rel}");
+        for sub in ["checkpoints", "export", "plots", "config.toml", "run.json"] {
+            assert!(rd.path.join(sub).exists(), "{sub}");
+        }
+        // A second run in the same second gets its own directory.
+        let rd2 = RunDir::create(&c, "test").unwrap();
+        assert_ne!(rd.path, rd2.path);
+
+        let mut m = rd.metrics().unwrap();
+        m.log(&record! {"step" => 1, "loss" => 0.5}).unwrap();
+        // Readable before the writer is dropped: each record is flushed.
+        let jsonl = std::fs::read_to_string(rd.path.join("metrics.jsonl")).unwrap();
+        assert_eq!(jsonl.lines().count(), 1);
+        m.log(&record! {"step" => 2, "loss" => 0.25, "extra" => "x"}).unwrap();
+        drop(m);
+        let mut m = rd.metrics().unwrap();
+        m.log(&record! {"step" => 3, "loss" => 0.125}).unwrap();
+        let csv = std::fs::read_to_string(rd.path.join("metrics.csv")).unwrap();
+        assert_eq!(csv, "step,loss\n1,0.5\n2,0.25\n3,0.125\n");
+        let jsonl = std::fs::read_to_string(rd.path.join("metrics.jsonl")).unwrap();
+        assert!(jsonl.lines().nth(1).unwrap().contains("\"extra\":\"x\""));
+    }
+
+    #[test]
+    fn devices_parse() {
+        assert_eq!(parse_device("cpu").unwrap(), Device::Cpu);
+        assert_eq!(parse_device("cuda:1").unwrap(), Device::Cuda(1));
+        assert!(parse_device("gpu").unwrap_err().to_string().contains("gpu"));
+    }
+}

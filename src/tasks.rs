@@ -1,0 +1,359 @@
+//! Task knowledge: the only thing ReDM knows about an environment (paper Section 3.1).
+//!
+//! A [`Task`] gives the observation/action spaces, the reward r(s, a, s'), the terminal function,
+//! the state bounds that keep generated states reachable, the initial-state distribution used for
+//! rehearsal (paper Section 4.1: N(0, I)), and how to build the real environment with a parameter.
+//! Every function is batched on tensors; no Python is involved.
+
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+use tch::{Device, Kind, Tensor};
+
+/// The environments redm knows. Names are kebab-case; gymnasium ids are accepted as aliases.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum Task {
+    InvertedPendulum,
+    MountainCar,
+    Acrobot,
+    HalfCheetah,
+    Hopper,
+    Walker2d,
+}
+
+/// The simulator parameter that a task's real environment is built with.
+#[derive(Clone, Copy, Debug)]
+pub struct TaskParam {
+    /// Keyword passed to the redm gymnasium variant (see `scripts/redm_envs.py`).
+    pub name: &'static str,
+    /// What the parameter means, for `redm envs`.
+    pub meaning: &'static str,
+    /// Value of the stock environment.
+    pub default: f64,
+    /// Values the paper evaluates (Section 4.1 and Appendix E).
+    pub paper_values: &'static [f64],
+}
+
+/// Gymnasium's HalfCheetah/Hopper/Walker2d forward reward is (x_after - x_before) / dt, and x is not
+/// in the observation. Task knowledge therefore uses the observed x-velocity of s' as a proxy for
+/// that one term; everything else (control cost, healthy reward, termination) is exact.
+#[derive(Clone, Copy, Debug)]
+pub struct ForwardProxy {
+    pub velocity_index: usize,
+    pub weight: f64,
+}
+
+impl Task {
+    pub const ALL: [Task; 6] = [
+        Task::InvertedPendulum,
+        Task::MountainCar,
+        Task::Acrobot,
+        Task::HalfCheetah,
+        Task::Hopper,
+        Task::Walker2d,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::InvertedPendulum => "inverted-pendulum",
+            Task::MountainCar => "mountain-car",
+            Task::Acrobot => "acrobot",
+            Task::HalfCheetah => "halfcheetah",
+            Task::Hopper => "hopper",
+            Task::Walker2d => "walker2d",
+        }
+    }
+
+    /// The redm gymnasium variant (registered by `scripts/redm_envs.py`).
+    pub fn gym_id(self) -> &'static str {
+        match self {
+            Task::InvertedPendulum => "redm/InvertedPendulum-v5",
+            Task::MountainCar => "redm/MountainCarContinuous-v0",
+            Task::Acrobot => "redm/AcrobotContinuous-v1",
+            Task::HalfCheetah => "redm/HalfCheetah-v5",
+            Task::Hopper => "redm/Hopper-v5",
+            Task::Walker2d => "redm/Walker2d-v5",
+        }
+    }
+
+    /// The stock gymnasium id the variant reproduces at the default parameter.
+    pub fn stock_gym_id(self) -> &'static str {
+        match self {
+            Task::InvertedPendulum => "InvertedPendulum-v5",
+            Task::MountainCar => "MountainCarContinuous-v0",
+            Task::Acrobot => "Acrobot-v1",
+            Task::HalfCheetah => "HalfCheetah-v5",
+            Task::Hopper => "Hopper-v5",
+            Task::Walker2d => "Walker2d-v5",
+        }
+    }
+
+    pub fn param(self) -> TaskParam {
+        const GRAVITY_5: &[f64] = &[0.5, 0.8, 1.0, 1.2, 1.5];
+        const GRAVITY_3: &[f64] = &[0.5, 1.0, 1.5];
+        let gravity = |paper_values| TaskParam {
+            name: "gravity_scale",
+            meaning: "gravity as a multiple of the standard -9.81",
+            default: 1.0,
+            paper_values,
+        };
+        match self {
+            Task::InvertedPendulum => gravity(GRAVITY_5),
+            Task::MountainCar => TaskParam {
+                name: "coef",
+                meaning: "hill shape: v += 0.0015 a - 0.0025 cos(coef x)",
+                default: 3.0,
+                paper_values: &[2.0, 2.5, 3.0, 3.5, 4.0],
+            },
+            Task::Acrobot => TaskParam {
+                name: "dt",
+                meaning: "RK4 integration step in seconds",
+                default: 0.2,
+                paper_values: &[0.15, 0.2, 0.25, 0.3, 0.4],
+            },
+            Task::HalfCheetah | Task::Hopper | Task::Walker2d => gravity(GRAVITY_3),
+        }
+    }
+
+    pub fn obs_dim(self) -> usize {
+        match self {
+            Task::InvertedPendulum => 4,
+            Task::MountainCar => 2,
+            Task::Acrobot => 6,
+            Task::HalfCheetah => 17,
+            Task::Hopper => 11,
+            Task::Walker2d => 17,
+        }
+    }
+
+    pub fn act_dim(self) -> usize {
+        match self {
+            Task::InvertedPendulum | Task::MountainCar | Task::Acrobot => 1,
+            Task::HalfCheetah | Task::Walker2d => 6,
+            Task::Hopper => 3,
+        }
+    }
+
+    /// Symmetric action bound: actions live in [-b, b]^act_dim.
+    pub fn action_bound(self) -> f64 {
+        match self {
+            Task::InvertedPendulum => 3.0,
+            _ => 1.0,
+        }
+    }
+
+    /// Episode length of the real environment (gymnasium's TimeLimit).
+    pub fn max_episode_steps(self) -> usize {
+        match self {
+            Task::MountainCar => 999,
+            Task::Acrobot => 500,
+            _ => 1000,
+        }
+    }
+
+    /// Bounds that generated states are clipped to during rehearsal (paper Section 3.1: "the range
+    /// of the state space prevents transitioning to unreachable states"). Where gymnasium declares
+    /// a finite box it is used; elsewhere the bound is a physically generous range (the rail of the
+    /// pendulum cart is [-1, 1]; Hopper/Walker2d velocities are clipped to +-10 by gymnasium).
+    pub fn state_bounds(self) -> (Vec<f64>, Vec<f64>) {
+        let sym = |high: Vec<f64>| (high.iter().map(|h| -h).collect(), high);
+        match self {
+            Task::InvertedPendulum => sym(vec![1.0, 0.5, 10.0, 20.0]),
+            Task::MountainCar => (vec![-1.2, -0.07], vec![0.6, 0.07]),
+            Task::Acrobot => {
+                use std::f64::consts::PI;
+                sym(vec![1.0, 1.0, 1.0, 1.0, 4.0 * PI, 9.0 * PI])
+            }
+            Task::HalfCheetah => {
+                let mut h = vec![5.0; 8];
+                h.extend(vec![30.0; 9]);
+                sym(h)
+            }
+            Task::Hopper => {
+                let mut h = vec![2.0, 1.0, 3.0, 3.0, 3.0];
+                h.extend(vec![10.0; 6]);
+                let (mut lo, hi) = sym(h);
+                lo[0] = 0.0;
+                (lo, hi)
+            }
+            Task::Walker2d => {
+                let mut h = vec![2.5, 1.5, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0];
+                h.extend(vec![10.0; 9]);
+                let (mut lo, hi) = sym(h);
+                lo[0] = 0.0;
+                (lo, hi)
+            }
+        }
+    }
+
+    /// Where the reward needs a quantity that is not in the observation (MuJoCo locomotion), the
+    /// proxy used for it. `None`: [`Task::reward`] is exact.
+    pub fn forward_proxy(self) -> Option<ForwardProxy> {
+        match self {
+            Task::HalfCheetah => Some(ForwardProxy { velocity_index: 8, weight: 1.0 }),
+            Task::Hopper => Some(ForwardProxy { velocity_index: 5, weight: 1.0 }),
+            Task::Walker2d => Some(ForwardProxy { velocity_index: 8, weight: 1.0 }),
+            _ => None,
+        }
+    }
+
+    /// r(s, a, s') for a batch: `s`, `s_next` are [B, obs_dim], `a` is [B, act_dim] (the raw action
+    /// the policy emitted, before the environment clips it). Returns [B] float32.
+    pub fn reward(self, _s: &Tensor, a: &Tensor, s_next: &Tensor) -> Tensor {
+        let terminal = self.terminal(s_next).to_kind(Kind::Float);
+        let ctrl = |w: f64| a.square().sum_dim_intlist(-1, false, Kind::Float) * w;
+        let forward = || {
+            let p = self.forward_proxy().expect("locomotion task has a forward proxy");
+            s_next.select(-1, p.velocity_index as i64).to_kind(Kind::Float) * p.weight
+        };
+        match self {
+            // Gymnasium v5: reward = 1 while not terminated, 0 on the terminating step.
+            Task::InvertedPendulum => 1.0 - terminal,
+            Task::MountainCar => terminal * 100.0 - a.select(-1, 0).square().to_kind(Kind::Float) * 0.1,
+            Task::Acrobot => terminal - 1.0,
+            Task::HalfCheetah => forward() - ctrl(0.1),
+            // healthy_reward = is_healthy * 1.0, and unhealthy == terminal for these two.
+            Task::Hopper | Task::Walker2d => forward() + (1.0 - terminal) - ctrl(1e-3),
+        }
+    }
+
+    /// Terminal function on s' for a batch: [B] bool.
+    pub fn terminal(self, s_next: &Tensor) -> Tensor {
+        let col = |i: i64| s_next.select(-1, i);
+        match self {
+            Task::InvertedPendulum => {
+                let nonfinite = s_next.isfinite().logical_not().any_dim(-1, false);
+                col(1).abs().gt(0.2).logical_or(&nonfinite)
+            }
+            Task::MountainCar => col(0).ge(0.45).logical_and(&col(1).ge(0.0)),
+            Task::Acrobot => {
+                // -cos(t1) - cos(t1 + t2) > 1 written in the observed cos/sin of t1 and t2.
+                let (c1, s1, c2, s2) = (col(0), col(1), col(2), col(3));
+                let cos12 = &c1 * &c2 - &s1 * &s2;
+                (-c1 - cos12).gt(1.0)
+            }
+            Task::HalfCheetah => Tensor::zeros([s_next.size()[0]], (Kind::Bool, s_next.device())),
+            Task::Hopper => {
+                // is_healthy: all(-100 < qpos[2:], qvel < 100), z > 0.7, |angle| < 0.2; obs[1:] is
+                // qpos[2:] and qvel (clipped to +-10 by gymnasium, so the state range rarely binds).
+                let rest = s_next.narrow(-1, 1, s_next.size()[1] - 1);
+                let state_ok = rest.gt(-100.0).logical_and(&rest.lt(100.0)).all_dim(-1, false);
+                let healthy = state_ok
+                    .logical_and(&col(0).gt(0.7))
+                    .logical_and(&col(1).gt(-0.2))
+                    .logical_and(&col(1).lt(0.2));
+                healthy.logical_not()
+            }
+            Task::Walker2d => {
+                let healthy = col(0)
+                    .gt(0.8)
+                    .logical_and(&col(0).lt(2.0))
+                    .logical_and(&col(1).gt(-1.0))
+                    .logical_and(&col(1).lt(1.0));
+                healthy.logical_not()
+            }
+        }
+    }
+
+    /// Rehearsal initial states: N(0, I) as in the paper (Section 4.1), clipped to the state bounds
+    /// so that every start is a reachable state. [n, obs_dim] float32.
+    pub fn initial_states(self, n: i64, device: Device) -> Tensor {
+        let s = Tensor::randn([n, self.obs_dim() as i64], (Kind::Float, device));
+        self.clip_to_bounds(&s)
+    }
+
+    /// Clips states to [`Task::state_bounds`].
+    pub fn clip_to_bounds(self, s: &Tensor) -> Tensor {
+        let (lo, hi) = self.state_bounds();
+        let device = s.device();
+        let lo = Tensor::from_slice(&lo).to_kind(Kind::Float).to_device(device);
+        let hi = Tensor::from_slice(&hi).to_kind(Kind::Float).to_device(device);
+        s.clamp_tensor(Some(&lo), Some(&hi))
+    }
+}
+
+impl fmt::Display for Task {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Task {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let key = s.to_ascii_lowercase().replace(['_', ' '], "-");
+        for t in Task::ALL {
+            let stock = t.stock_gym_id().to_ascii_lowercase();
+            let stock_base = stock.split('-').next().unwrap_or_default().to_string();
+            if key == t.name() || key == stock || key == stock_base || key == t.gym_id().to_ascii_lowercase() {
+                return Ok(t);
+            }
+        }
+        if matches!(key.as_str(), "mountaincarcontinuous" | "mountaincar") {
+            return Ok(Task::MountainCar);
+        }
+        if key == "invertedpendulum" {
+            return Ok(Task::InvertedPendulum);
+        }
+        let names: Vec<_> = Task::ALL.iter().map(|t| t.name()).collect();
+        bail!("unknown task `{s}`; expected one of {}", names.join(", "))
+    }
+}
+
+impl TryFrom<String> for Task {
+    type Error = anyhow::Error;
+    fn try_from(s: String) -> Result<Self> {
+        s.parse()
+    }
+}
+
+impl From<Task> for String {
+    fn from(t: Task) -> String {
+        t.name().to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_aliases_parse() {
+        for t in Task::ALL {
+            assert_eq!(t.name().parse::<Task>().unwrap(), t);
+            assert_eq!(t.stock_gym_id().parse::<Task>().unwrap(), t);
+            assert_eq!(t.gym_id().parse::<Task>().unwrap(), t);
+        }
+        assert_eq!("MountainCarContinuous".parse::<Task>().unwrap(), Task::MountainCar);
+        let err = "cartpole".parse::<Task>().unwrap_err().to_string();
+        assert!(err.contains("cartpole") && err.contains("inverted-pendulum"), "{err}");
+    }
+
+    #[test]
+    fn bounds_match_dims_and_initial_states_respect_them() {
+        for t in Task::ALL {
+            let (lo, hi) = t.state_bounds();
+            assert_eq!(lo.len(), t.obs_dim());
+            assert_eq!(hi.len(), t.obs_dim());
+            assert!(lo.iter().zip(&hi).all(|(l, h)| l < h), "{t}");
+            let s = t.initial_states(512, Device::Cpu);
+            assert_eq!(s.size(), [512, t.obs_dim() as i64]);
+            let lo = Tensor::from_slice(&lo).to_kind(Kind::Float);
+            let hi = Tensor::from_slice(&hi).to_kind(Kind::Float);
+            assert!(bool::try_from(s.ge_tensor(&lo).all()).unwrap());
+            assert!(bool::try_from(s.le_tensor(&hi).all()).unwrap());
+        }
+    }
+
+    #[test]
+    fn mountain_car_reward_by_hand() {
+        let s = Tensor::zeros([2, 2], (Kind::Float, Device::Cpu));
+        let s_next = Tensor::from_slice(&[0.5f32, 0.01, 0.2, 0.01]).view([2, 2]);
+        let a = Tensor::from_slice(&[2.0f32, -0.5]).view([2, 1]);
+        let r: Vec<f32> = Vec::try_from(Task::MountainCar.reward(&s, &a, &s_next)).unwrap();
+        assert!((r[0] - (100.0 - 0.4)).abs() < 1e-5, "{r:?}");
+        assert!((r[1] + 0.025).abs() < 1e-6, "{r:?}");
+    }
+}
