@@ -4,13 +4,22 @@
 //! - [`tasks`]: task knowledge — reward, terminal function, state bounds, rehearsal initial states [3.1]
 //! - [`gym`]: the pyo3 bridge to gymnasium for ground-truth evaluation
 //! - [`config`], [`run`]: configuration, run directories, metrics, progress, seeding
+//! - [`nn`]: MLPs, the tanh-Gaussian actor, twin critics, `EnsembleLinear`
+//! - [`dynamics`]: Gaussian dynamics models / ensembles trained by NLL
+//! - [`encoder`]: context encoders φ (Transformer, GRU) [Eq. 1]
+//! - [`rl`]: SAC (`rl::sac`), PPO (`rl::ppo`), replay buffers (`rl::buffer`)
+//! - [`checkpoint`]: atomic safetensors checkpoints of several VarStores
 //! - [`eval`]: policy evaluation in real environments
 //! - [`bench`]: side-by-side benchmarks against reference implementations
 
 pub mod bench;
+pub mod checkpoint;
 pub mod config;
+pub mod dynamics;
+pub mod encoder;
 pub mod eval;
 pub mod gym;
 pub mod nn;
+pub mod rl;
 pub mod run;
 pub mod tasks;

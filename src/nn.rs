@@ -187,6 +187,50 @@ impl TwinQ {
     }
 }
 
+/// `E` independent linear layers in one batched matmul (OfflineRL-Kit `EnsembleLinear`): weight
+/// `[E, in, out]`, bias `[E, 1, out]`, input `[E, B, in]` (or `[B, in]`, broadcast to every member).
+#[derive(Debug)]
+pub struct EnsembleLinear {
+    pub weight: Tensor,
+    pub bias: Tensor,
+}
+
+impl EnsembleLinear {
+    /// Truncated-normal weights with std 1/(2 sqrt(in)) as in OfflineRL-Kit, zero bias.
+    pub fn new(p: nn::Path, members: i64, input: i64, output: i64) -> EnsembleLinear {
+        let std = 1.0 / (2.0 * (input as f64).sqrt());
+        let weight = p.var("weight", &[members, input, output], Init::Const(0.0));
+        tch::no_grad(|| {
+            // Truncated at 2 std: resample the tails until none is left.
+            let shape = [members, input, output];
+            let mut w = Tensor::randn(shape, (Kind::Float, p.device())) * std;
+            for _ in 0..20 {
+                let tails = w.abs().gt(2.0 * std);
+                if !bool::try_from(tails.any()).unwrap_or(false) {
+                    break;
+                }
+                w = w.where_self(&tails.logical_not(), &(Tensor::randn(shape, (Kind::Float, p.device())) * std));
+            }
+            let _ = weight.shallow_clone().copy_(&w.clamp(-2.0 * std, 2.0 * std));
+        });
+        let bias = p.var("bias", &[members, 1, output], Init::Const(0.0));
+        EnsembleLinear { weight, bias }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        if x.dim() == 2 {
+            x.matmul(&self.weight) + &self.bias
+        } else {
+            self.bias.baddbmm(x, &self.weight, 1.0, 1.0)
+        }
+    }
+
+    /// Forward of one member only (for tests and single-model rollouts).
+    pub fn forward_member(&self, x: &Tensor, member: i64) -> Tensor {
+        x.matmul(&self.weight.get(member)) + self.bias.get(member)
+    }
+}
+
 /// Polyak averaging `target ← τ·source + (1-τ)·target`, in place and without autograd. The two
 /// stores must hold the same variable names.
 pub fn polyak_update(target: &nn::VarStore, source: &nn::VarStore, tau: f64) {
@@ -260,6 +304,23 @@ mod tests {
             s += f(i as f64 * h) * if i % 2 == 1 { 4.0 } else { 2.0 };
         }
         s * h / 3.0 * 2.0 / std::f64::consts::PI.sqrt()
+    }
+
+    #[test]
+    fn ensemble_linear_batched_forward_equals_per_member_forward() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let l = EnsembleLinear::new(vs.root() / "l", 5, 3, 4);
+        let x = Tensor::randn([5, 7, 3], (Kind::Float, Device::Cpu));
+        let y = l.forward(&x);
+        for e in 0..5 {
+            let ye = l.forward_member(&x.get(e), e);
+            assert!(bool::try_from(y.get(e).allclose(&ye, 1e-5, 1e-6, false)).unwrap());
+        }
+        // A [B, in] input goes to every member.
+        let x2 = Tensor::randn([7, 3], (Kind::Float, Device::Cpu));
+        let y2 = l.forward(&x2);
+        assert_eq!(y2.size(), [5, 7, 4]);
+        assert!(bool::try_from(y2.get(2).allclose(&l.forward_member(&x2, 2), 1e-5, 1e-6, false)).unwrap());
     }
 
     #[test]

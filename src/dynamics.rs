@@ -1,0 +1,395 @@
+//! Gaussian dynamics models. One module serves both as a single ReDM candidate model (E = 1) and
+//! as a supervised ensemble (MAPLE / MOPO, E = 7 or 20), following OfflineRL-Kit
+//! (`modules/dynamics_module.py`, `dynamics/ensemble_dynamics.py`):
+//! inputs [s, a] standardised by a scaler saved with the weights, swish MLP of [`EnsembleLinear`]
+//! layers, outputs the mean and log-variance of [Δs, r] (r only where the task asks for it), the
+//! log-variance soft-clamped between learnable bounds.
+
+use crate::nn::EnsembleLinear;
+use anyhow::{bail, Context, Result};
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use tch::nn::{self, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DynamicsConfig {
+    /// Ensemble members (OfflineRL-Kit: 7; MAPLE: 20; a ReDM candidate: 1).
+    pub members: i64,
+    /// Members kept as elites by holdout MSE (OfflineRL-Kit: 5; MAPLE: 14).
+    pub elites: i64,
+    /// Hidden widths (OfflineRL-Kit: 4 x 200).
+    pub hidden: Vec<i64>,
+    /// L2 coefficient per layer, hidden layers then output (OfflineRL-Kit's values).
+    pub weight_decay: Vec<f64>,
+    /// Also predict the reward (tasks whose reward is not fully known, see `Task::forward_proxy`).
+    pub predict_reward: bool,
+    pub lr: f64,
+    pub batch_size: i64,
+    /// Holdout fraction, capped at `max_holdout` samples.
+    pub holdout_ratio: f64,
+    pub max_holdout: i64,
+    /// Stop after this many epochs without a >1% holdout improvement of any member.
+    pub max_epochs_since_update: usize,
+    /// Hard cap on epochs (0 = none).
+    pub max_epochs: usize,
+}
+
+impl Default for DynamicsConfig {
+    fn default() -> Self {
+        DynamicsConfig {
+            members: 7,
+            elites: 5,
+            hidden: vec![200, 200, 200, 200],
+            weight_decay: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
+            predict_reward: true,
+            lr: 1e-3,
+            batch_size: 256,
+            holdout_ratio: 0.2,
+            max_holdout: 1000,
+            max_epochs_since_update: 5,
+            max_epochs: 0,
+        }
+    }
+}
+
+/// Gaussian ensemble over Δs (and r). Owns its VarStore so it saves and loads as one file.
+pub struct GaussianEnsemble {
+    pub vs: nn::VarStore,
+    layers: Vec<EnsembleLinear>,
+    max_logvar: Tensor,
+    min_logvar: Tensor,
+    scaler_mu: Tensor,
+    scaler_std: Tensor,
+    elite_mask: Tensor,
+    pub obs_dim: i64,
+    pub act_dim: i64,
+    pub members: i64,
+    pub predict_reward: bool,
+    weight_decay: Vec<f64>,
+}
+
+/// What `fit` measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct FitReport {
+    pub epochs: usize,
+    pub train_samples: i64,
+    pub holdout_samples: i64,
+    /// Per member: holdout MSE of the mean on raw targets (OfflineRL-Kit's elite criterion).
+    pub holdout_mse: Vec<f64>,
+    /// Elite members' holdout MSE of Δs standardised by the data's Δs std.
+    pub holdout_mse_standardised: f64,
+    /// Elite members' holdout Gaussian NLL per dimension.
+    pub holdout_nll: f64,
+    pub elites: Vec<i64>,
+    /// Training loss per epoch (mean over batches).
+    pub train_loss: Vec<f64>,
+}
+
+impl GaussianEnsemble {
+    pub fn new(obs_dim: i64, act_dim: i64, cfg: &DynamicsConfig, device: Device) -> Result<GaussianEnsemble> {
+        if cfg.weight_decay.len() != cfg.hidden.len() + 1 {
+            bail!(
+                "dynamics.weight_decay has {} entries, expected one per layer ({} hidden + output)",
+                cfg.weight_decay.len(),
+                cfg.hidden.len()
+            );
+        }
+        if cfg.elites < 1 || cfg.elites > cfg.members {
+            bail!("dynamics.elites = {} must be between 1 and dynamics.members = {}", cfg.elites, cfg.members);
+        }
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let out = obs_dim + cfg.predict_reward as i64;
+        let mut dims = vec![obs_dim + act_dim];
+        dims.extend(&cfg.hidden);
+        let mut layers: Vec<EnsembleLinear> = (0..cfg.hidden.len())
+            .map(|i| EnsembleLinear::new(&root / "backbones" / i, cfg.members, dims[i], dims[i + 1]))
+            .collect();
+        layers.push(EnsembleLinear::new(&root / "output_layer", cfg.members, dims[cfg.hidden.len()], 2 * out));
+        let max_logvar = root.var("max_logvar", &[1, out], nn::Init::Const(0.5));
+        let min_logvar = root.var("min_logvar", &[1, out], nn::Init::Const(-10.0));
+        let scaler_mu = (&root / "scaler").zeros_no_train("mu", &[obs_dim + act_dim]);
+        let scaler_std = (&root / "scaler").ones_no_train("std", &[obs_dim + act_dim]);
+        let elite_mask = root.ones_no_train("elite_mask", &[cfg.members]);
+        Ok(GaussianEnsemble {
+            vs,
+            layers,
+            max_logvar,
+            min_logvar,
+            scaler_mu,
+            scaler_std,
+            elite_mask,
+            obs_dim,
+            act_dim,
+            members: cfg.members,
+            predict_reward: cfg.predict_reward,
+            weight_decay: cfg.weight_decay.clone(),
+        })
+    }
+
+    /// Mean and log-variance of [Δs, r]: `obs` [B, o] or [E, B, o], `act` likewise; out [E, B, out].
+    pub fn forward(&self, obs: &Tensor, act: &Tensor) -> (Tensor, Tensor) {
+        let x = (Tensor::cat(&[obs, act], -1) - &self.scaler_mu) / &self.scaler_std;
+        let mut h = x;
+        let n = self.layers.len();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h);
+            if i + 1 < n {
+                h = h.silu();
+            }
+        }
+        let out = h.size()[h.dim() - 1] / 2;
+        let mean = h.narrow(-1, 0, out);
+        let logvar = h.narrow(-1, out, out);
+        // Soft clamp (PETS / OfflineRL-Kit): differentiable bounds that are learned.
+        let logvar = &self.max_logvar - (&self.max_logvar - logvar).softplus();
+        let logvar = &self.min_logvar + (logvar - &self.min_logvar).softplus();
+        (mean, logvar)
+    }
+
+    /// Samples s' (and r when predicted) from every member: returns ([E, B, o], Option<[E, B]>).
+    pub fn sample(&self, obs: &Tensor, act: &Tensor, deterministic: bool) -> (Tensor, Option<Tensor>) {
+        let (mean, logvar) = self.forward(obs, act);
+        let y = if deterministic { mean } else { &mean + (logvar * 0.5).exp() * mean.randn_like() };
+        let next = y.narrow(-1, 0, self.obs_dim) + obs;
+        let reward = self.predict_reward.then(|| y.select(-1, self.obs_dim));
+        (next, reward)
+    }
+
+    /// Indices of the elite members.
+    pub fn elites(&self) -> Vec<i64> {
+        let mask: Vec<f32> = Vec::try_from(&self.elite_mask).unwrap_or_default();
+        mask.iter().enumerate().filter(|(_, &m)| m > 0.5).map(|(i, _)| i as i64).collect()
+    }
+
+    /// OfflineRL-Kit's training loss on [E, B, ·] batches:
+    /// Σ_e mean((μ - y)² e^{-logvar}) + Σ_e mean(logvar) + 0.01 Σ max_logvar - 0.01 Σ min_logvar + L2.
+    pub fn nll_loss(&self, obs: &Tensor, act: &Tensor, target: &Tensor) -> Tensor {
+        let (mean, logvar) = self.forward(obs, act);
+        let inv_var = (-&logvar).exp();
+        let mse_inv = ((&mean - target).square() * inv_var).mean_dim([1, 2].as_slice(), false, Kind::Float);
+        let var_loss = logvar.mean_dim([1, 2].as_slice(), false, Kind::Float);
+        let mut loss = mse_inv.sum(Kind::Float) + var_loss.sum(Kind::Float);
+        loss = loss + self.max_logvar.sum(Kind::Float) * 0.01 - self.min_logvar.sum(Kind::Float) * 0.01;
+        for (l, wd) in self.layers.iter().zip(&self.weight_decay) {
+            loss = loss + l.weight.square().sum(Kind::Float) * (0.5 * wd);
+        }
+        loss
+    }
+
+    /// Sets the input scaler from data (std floored at 1e-12 → 1, as OfflineRL-Kit).
+    fn fit_scaler(&mut self, inputs: &Tensor) {
+        let mu = inputs.mean_dim(0, false, Kind::Float);
+        let std = inputs.std_dim(0, false, false);
+        let std = std.where_self(&std.ge(1e-12), &std.ones_like());
+        tch::no_grad(|| {
+            let _ = self.scaler_mu.copy_(&mu);
+            let _ = self.scaler_std.copy_(&std);
+        });
+    }
+
+    /// Supervised fit on (s, a, s', r): holdout split, per-member bootstrap order, early stopping on
+    /// >1% holdout improvements, per-member best snapshots restored at the end, elites by holdout MSE.
+    pub fn fit(&mut self, obs: &Tensor, act: &Tensor, next_obs: &Tensor, reward: Option<&Tensor>, cfg: &DynamicsConfig, rng: &mut StdRng) -> Result<FitReport> {
+        let n = obs.size()[0];
+        let delta = next_obs - obs;
+        let target = match (self.predict_reward, reward) {
+            (true, Some(r)) => Tensor::cat(&[&delta, &r.view([-1, 1])], -1),
+            (true, None) => bail!("this dynamics model predicts rewards but no rewards were given"),
+            (false, _) => delta.shallow_clone(),
+        };
+        let holdout = ((n as f64 * cfg.holdout_ratio) as i64).min(cfg.max_holdout);
+        if n - holdout < 2 || holdout < 1 {
+            bail!("dynamics fit needs at least a few transitions, got {n}");
+        }
+        let mut perm: Vec<i64> = (0..n).collect();
+        perm.shuffle(rng);
+        let device = obs.device();
+        let perm = Tensor::from_slice(&perm).to_device(device);
+        let (tr, ho) = (perm.narrow(0, holdout, n - holdout), perm.narrow(0, 0, holdout));
+        let (tr_obs, tr_act, tr_y) = (obs.index_select(0, &tr), act.index_select(0, &tr), target.index_select(0, &tr));
+        let (ho_obs, ho_act, ho_y) = (obs.index_select(0, &ho), act.index_select(0, &ho), target.index_select(0, &ho));
+        self.fit_scaler(&Tensor::cat(&[&tr_obs, &tr_act], -1));
+        let delta_std = delta.std_dim(0, false, false).clamp_min(1e-6);
+
+        let mut opt = nn::Adam::default().build(&self.vs, cfg.lr).context("building Adam")?;
+        let n_train = n - holdout;
+        let e = self.members;
+        let mut best = self.holdout_mse(&ho_obs, &ho_act, &ho_y);
+        let mut snapshot = self.snapshot();
+        let (mut since_update, mut epochs, mut train_loss) = (0, 0, Vec::new());
+        let bar = crate::run::progress(cfg.max_epochs.max(1) as u64, "dynamics");
+        loop {
+            // Each member sees the training set in its own random order.
+            let order = Tensor::stack(&(0..e).map(|_| Tensor::randperm(n_train, (Kind::Int64, device))).collect::<Vec<_>>(), 0);
+            let (mut sum, mut batches) = (0.0, 0);
+            for start in (0..n_train).step_by(cfg.batch_size as usize) {
+                let len = cfg.batch_size.min(n_train - start);
+                let idx = order.narrow(1, start, len).reshape([-1]);
+                let shape = |t: &Tensor| t.index_select(0, &idx).view([e, len, -1]);
+                let loss = self.nll_loss(&shape(&tr_obs), &shape(&tr_act), &shape(&tr_y));
+                opt.backward_step(&loss);
+                sum += f64::try_from(&loss)?;
+                batches += 1;
+            }
+            epochs += 1;
+            train_loss.push(sum / batches as f64);
+            let new = self.holdout_mse(&ho_obs, &ho_act, &ho_y);
+            let improved: Vec<usize> = (0..e as usize).filter(|&i| (best[i] - new[i]) / best[i] > 0.01).collect();
+            for &i in &improved {
+                best[i] = new[i];
+                for (s, (_, v)) in snapshot.iter_mut().zip(self.member_vars()) {
+                    tch::no_grad(|| s.get(i as i64).copy_(&v.get(i as i64)));
+                }
+            }
+            since_update = if improved.is_empty() { since_update + 1 } else { 0 };
+            bar.inc(1);
+            bar.set_message(format!("train loss {:.4} holdout mse {:.5}", sum / batches as f64, crate::bench::median(&new)));
+            if since_update >= cfg.max_epochs_since_update || (cfg.max_epochs > 0 && epochs >= cfg.max_epochs) {
+                break;
+            }
+        }
+        bar.finish_and_clear();
+        for (s, (_, mut v)) in snapshot.iter().zip(self.member_vars()) {
+            tch::no_grad(|| v.copy_(s));
+        }
+        let mut ranked: Vec<usize> = (0..e as usize).collect();
+        ranked.sort_by(|&a, &b| best[a].total_cmp(&best[b]));
+        let elites: Vec<i64> = ranked[..cfg.elites as usize].iter().map(|&i| i as i64).collect();
+        tch::no_grad(|| {
+            let _ = self.elite_mask.fill_(0.0);
+            for &i in &elites {
+                let _ = self.elite_mask.get(i).fill_(1.0);
+            }
+        });
+        let (mse_std, nll) = tch::no_grad(|| {
+            let (mean, logvar) = self.forward(&ho_obs, &ho_act);
+            let el = Tensor::from_slice(&elites).to_device(device);
+            let (mean, logvar) = (mean.index_select(0, &el), logvar.index_select(0, &el));
+            let o = self.obs_dim;
+            let z = (mean.narrow(-1, 0, o) - ho_y.narrow(-1, 0, o)) / &delta_std;
+            let nll = (&logvar + (&mean - &ho_y).square() * (-&logvar).exp() + (2.0 * std::f64::consts::PI).ln()) * 0.5;
+            (f64::try_from(z.square().mean(Kind::Float)), f64::try_from(nll.mean(Kind::Float)))
+        });
+        Ok(FitReport {
+            epochs,
+            train_samples: n_train,
+            holdout_samples: holdout,
+            holdout_mse: best,
+            holdout_mse_standardised: mse_std?,
+            holdout_nll: nll?,
+            elites,
+            train_loss,
+        })
+    }
+
+    /// Per-member holdout MSE of the mean on raw targets.
+    fn holdout_mse(&self, obs: &Tensor, act: &Tensor, target: &Tensor) -> Vec<f64> {
+        tch::no_grad(|| {
+            let (mean, _) = self.forward(obs, act);
+            let mse = (mean - target).square().mean_dim([1, 2].as_slice(), false, Kind::Float);
+            Vec::<f64>::try_from(mse.to_kind(Kind::Double)).unwrap_or_default()
+        })
+    }
+
+    /// The per-member (leading dim E) layer weights and biases.
+    fn member_vars(&self) -> Vec<(String, Tensor)> {
+        self.layers.iter().flat_map(|l| [("w".to_string(), l.weight.shallow_clone()), ("b".to_string(), l.bias.shallow_clone())]).collect()
+    }
+
+    fn snapshot(&self) -> Vec<Tensor> {
+        self.member_vars().iter().map(|(_, v)| v.detach().copy()).collect()
+    }
+
+    /// Saves weights, log-variance bounds, scaler and elites as safetensors.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        self.vs.save(path).with_context(|| format!("saving dynamics model to {}", path.display()))
+    }
+
+    /// Loads what `save` wrote into a model built with the same config.
+    pub fn load(&mut self, path: &Path) -> Result<()> {
+        self.vs.load(path).with_context(|| format!("loading dynamics model from {} (is it a redm dynamics checkpoint of the same shape?)", path.display()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn small_cfg() -> DynamicsConfig {
+        DynamicsConfig { members: 3, elites: 2, hidden: vec![32, 32], weight_decay: vec![2.5e-5, 5e-5, 1e-4], predict_reward: true, max_epochs: 60, ..DynamicsConfig::default() }
+    }
+
+    /// s' = A s + B a + 0.01 ε, r = s·1: the fit must beat predicting zero change by far.
+    #[test]
+    fn nll_training_fits_a_known_linear_system_and_loss_decreases() {
+        tch::manual_seed(0);
+        let mut rng = StdRng::seed_from_u64(0);
+        let (n, o, a) = (2000, 3, 2);
+        let opts = (Kind::Float, Device::Cpu);
+        let s = Tensor::randn([n, o], opts);
+        let act = Tensor::rand([n, a], opts) * 2.0 - 1.0;
+        let am = Tensor::from_slice(&[0.9f32, 0.1, 0.0, -0.1, 0.8, 0.2, 0.0, 0.0, 1.0]).view([3, 3]);
+        let bm = Tensor::from_slice(&[0.5f32, 0.0, 0.0, 0.3, 0.2, 0.2]).view([2, 3]);
+        let s_next = s.matmul(&am) + act.matmul(&bm) + Tensor::randn([n, o], opts) * 0.01;
+        let r = s.sum_dim_intlist(-1, false, Kind::Float);
+        let cfg = small_cfg();
+        let mut m = GaussianEnsemble::new(o, a, &cfg, Device::Cpu).unwrap();
+        let rep = m.fit(&s, &act, &s_next, Some(&r), &cfg, &mut rng).unwrap();
+        assert!(rep.train_loss.last().unwrap() < &(rep.train_loss[0] - 1.0), "{:?}", rep.train_loss);
+        assert!(rep.holdout_mse_standardised < 0.02, "{rep:?}");
+        assert_eq!(rep.elites.len(), 2);
+        assert_eq!(m.elites(), { let mut e = rep.elites.clone(); e.sort(); e });
+        // Deterministic prediction of s' close to the truth on fresh data.
+        let s2 = Tensor::randn([200, o], opts);
+        let a2 = Tensor::rand([200, a], opts) * 2.0 - 1.0;
+        let truth = s2.matmul(&am) + a2.matmul(&bm);
+        let (pred, rew) = tch::no_grad(|| m.sample(&s2, &a2, true));
+        let err = f64::try_from((pred.get(rep.elites[0]) - &truth).square().mean(Kind::Float)).unwrap();
+        assert!(err < 5e-3, "prediction error {err}");
+        assert_eq!(rew.unwrap().size(), [3, 200]);
+    }
+
+    #[test]
+    fn save_load_gives_identical_outputs_and_scaler() {
+        let cfg = small_cfg();
+        let m = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
+        tch::no_grad(|| {
+            let _ = m.scaler_mu.shallow_clone().fill_(0.3);
+        });
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("dyn.safetensors");
+        m.save(&p).unwrap();
+        let mut m2 = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
+        m2.load(&p).unwrap();
+        let s = Tensor::randn([4, 3], (Kind::Float, Device::Cpu));
+        let a = Tensor::randn([4, 2], (Kind::Float, Device::Cpu));
+        let (m1, l1) = m.forward(&s, &a);
+        let (m2o, l2) = m2.forward(&s, &a);
+        assert!(bool::try_from(m1.allclose(&m2o, 0.0, 0.0, false)).unwrap());
+        assert!(bool::try_from(l1.allclose(&l2, 0.0, 0.0, false)).unwrap());
+        // A file of another shape is refused with the path in the message.
+        let other = GaussianEnsemble::new(4, 2, &cfg, Device::Cpu).unwrap();
+        let q = d.path().join("other.safetensors");
+        other.save(&q).unwrap();
+        let err = format!("{:#}", m2.load(&q).unwrap_err());
+        assert!(err.contains("other.safetensors"), "{err}");
+    }
+
+    #[test]
+    fn logvar_stays_within_learned_bounds() {
+        let cfg = small_cfg();
+        let m = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
+        let s = Tensor::randn([64, 3], (Kind::Float, Device::Cpu)) * 100.0;
+        let a = Tensor::randn([64, 2], (Kind::Float, Device::Cpu)) * 100.0;
+        let (_, lv) = m.forward(&s, &a);
+        // The second softplus can lift the top by at most log(1 + e^-(max - min)) ≈ 3e-5.
+        assert!(f64::try_from(lv.max()).unwrap() <= 0.5 + 1e-4);
+        assert!(f64::try_from(lv.min()).unwrap() >= -10.0 - 1e-6);
+    }
+}

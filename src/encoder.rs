@@ -1,0 +1,272 @@
+//! Context encoders φ (paper Eq. 1: z_t = φ(c_t)) over the last K transitions (s, a, s' - s) seen
+//! before acting at step t. A Transformer encoder (default) and a MAPLE-style GRU.
+//!
+//! Both read a right-aligned window `[N, K, f]` with a validity mask `[N, K]`: at the start of an
+//! episode (t < K) the left slots are padding and are masked out, so they cannot influence z.
+//! Training and run time use the same windows, so what the policy sees when it acts is exactly
+//! what it was trained on.
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderKind {
+    Transformer,
+    Gru,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EncoderConfig {
+    pub kind: EncoderKind,
+    /// K: transitions in the context window.
+    pub context_len: i64,
+    /// Dimension of z (MAPLE: 16).
+    pub z_dim: i64,
+    /// Transformer width, heads and blocks.
+    pub d_model: i64,
+    pub heads: i64,
+    pub layers: i64,
+    /// GRU hidden size (MAPLE: 128).
+    pub gru_hidden: i64,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        EncoderConfig { kind: EncoderKind::Transformer, context_len: 10, z_dim: 16, d_model: 64, heads: 4, layers: 1, gru_hidden: 128 }
+    }
+}
+
+/// Features of one transition: [s, a, s' - s].
+pub fn transition_features(s: &Tensor, a: &Tensor, s_next: &Tensor) -> Tensor {
+    Tensor::cat(&[s, a, &(s_next - s)], -1)
+}
+
+/// For every step t of segments `[B, T, f]`, the window of transitions t-K .. t-1 (those seen
+/// before acting at t), right-aligned: windows `[B*T, K, f]` and validity `[B*T, K]`.
+pub fn segment_windows(features: &Tensor, k: i64) -> (Tensor, Tensor) {
+    let (b, t, f) = features.size3().expect("features must be [B, T, f]");
+    let padded = features.constant_pad_nd([0, 0, k, 0]);
+    // unfold: [B, T + 1, f, K]; window t spans padded t .. t+K-1 = original t-K .. t-1.
+    let windows = padded.unfold(1, k, 1).narrow(1, 0, t).permute([0, 1, 3, 2]).reshape([b * t, k, f]);
+    let steps = Tensor::arange(t, (Kind::Int64, features.device())).view([t, 1]);
+    let slot = Tensor::arange(k, (Kind::Int64, features.device())).view([1, k]);
+    let valid = slot.ge_tensor(&(-steps + k)).unsqueeze(0).expand([b, t, k], false).reshape([b * t, k]);
+    (windows, valid)
+}
+
+#[derive(Debug)]
+struct Block {
+    ln1: nn::LayerNorm,
+    qkv: nn::Linear,
+    proj: nn::Linear,
+    ln2: nn::LayerNorm,
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+    heads: i64,
+}
+
+impl Block {
+    fn new(p: nn::Path, d: i64, heads: i64) -> Block {
+        let ln = |n: &str| nn::layer_norm(&p / n, vec![d], Default::default());
+        Block {
+            ln1: ln("ln1"),
+            qkv: nn::linear(&p / "attn" / "qkv", d, 3 * d, Default::default()),
+            proj: nn::linear(&p / "attn" / "proj", d, d, Default::default()),
+            ln2: ln("ln2"),
+            fc1: nn::linear(&p / "mlp" / "fc1", d, 4 * d, Default::default()),
+            fc2: nn::linear(&p / "mlp" / "fc2", 4 * d, d, Default::default()),
+            heads,
+        }
+    }
+
+    /// Pre-LN block; `allowed` is the boolean attention mask [N, 1, L, L].
+    fn forward(&self, x: &Tensor, allowed: &Tensor) -> Tensor {
+        let (n, l, d) = x.size3().expect("[N, L, d]");
+        let hd = d / self.heads;
+        let qkv = self.qkv.forward(&self.ln1.forward(x)).view([n, l, 3, self.heads, hd]).permute([2, 0, 3, 1, 4]);
+        let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
+        let att = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(allowed), 0.0, false, None, false);
+        let x = x + self.proj.forward(&att.transpose(1, 2).reshape([n, l, d]));
+        let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)).gelu("none"));
+        x + h
+    }
+}
+
+/// Transformer encoder: transition embedding + learned positional embedding, a learned readout
+/// token after the K slots, pre-LN blocks with causal + padding masks, z = tanh(head(readout)).
+#[derive(Debug)]
+pub struct TransformerEncoder {
+    embed: nn::Linear,
+    pos_emb: Tensor,
+    readout: Tensor,
+    blocks: Vec<Block>,
+    ln_f: nn::LayerNorm,
+    head: nn::Linear,
+}
+
+impl TransformerEncoder {
+    pub fn new(p: nn::Path, feature_dim: i64, cfg: &EncoderConfig) -> TransformerEncoder {
+        let d = cfg.d_model;
+        TransformerEncoder {
+            embed: nn::linear(&p / "embed", feature_dim, d, Default::default()),
+            pos_emb: p.var("pos_emb", &[cfg.context_len + 1, d], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+            readout: p.var("readout", &[1, 1, d], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+            blocks: (0..cfg.layers).map(|i| Block::new(&p / "blocks" / i, d, cfg.heads)).collect(),
+            ln_f: nn::layer_norm(&p / "ln_f", vec![d], Default::default()),
+            head: nn::linear(&p / "head", d, cfg.z_dim, Default::default()),
+        }
+    }
+
+    pub fn forward(&self, window: &Tensor, valid: &Tensor) -> Tensor {
+        let (n, k, _) = window.size3().expect("window must be [N, K, f]");
+        let tokens = Tensor::cat(&[self.embed.forward(window), self.readout.expand([n, 1, -1], false)], 1) + &self.pos_emb;
+        let l = k + 1;
+        let dev = window.device();
+        let key_valid = Tensor::cat(&[valid.shallow_clone(), Tensor::ones([n, 1], (Kind::Bool, dev))], 1);
+        // Causal (slot i sees slots j <= i, i.e. earlier transitions) and padding (no invalid keys).
+        // The diagonal stays allowed so padded query slots have a finite softmax; valid slots and
+        // the readout never attend to them.
+        let causal = Tensor::ones([l, l], (Kind::Bool, dev)).tril(0);
+        let eye = Tensor::eye(l, (Kind::Bool, dev));
+        let allowed = causal.unsqueeze(0).logical_and(&key_valid.unsqueeze(1)).logical_or(&eye.unsqueeze(0)).unsqueeze(1);
+        let mut h = tokens;
+        for b in &self.blocks {
+            h = b.forward(&h, &allowed);
+        }
+        self.head.forward(&self.ln_f.forward(&h.select(1, k))).tanh()
+    }
+}
+
+/// MAPLE-style GRU over the window (PyTorch `nn.GRU` parameter names), padded slots skipped by
+/// keeping the hidden state, z = tanh(head(h_K)).
+#[derive(Debug)]
+pub struct GruEncoder {
+    w_ih: Tensor,
+    w_hh: Tensor,
+    b_ih: Tensor,
+    b_hh: Tensor,
+    head: nn::Linear,
+    hidden: i64,
+}
+
+impl GruEncoder {
+    pub fn new(p: nn::Path, feature_dim: i64, cfg: &EncoderConfig) -> GruEncoder {
+        let h = cfg.gru_hidden;
+        let bound = 1.0 / (h as f64).sqrt();
+        let init = nn::Init::Uniform { lo: -bound, up: bound };
+        let g = &p / "gru";
+        GruEncoder {
+            w_ih: g.var("weight_ih_l0", &[3 * h, feature_dim], init),
+            w_hh: g.var("weight_hh_l0", &[3 * h, h], init),
+            b_ih: g.var("bias_ih_l0", &[3 * h], init),
+            b_hh: g.var("bias_hh_l0", &[3 * h], init),
+            head: nn::linear(&p / "head", h, cfg.z_dim, Default::default()),
+            hidden: h,
+        }
+    }
+
+    pub fn forward(&self, window: &Tensor, valid: &Tensor) -> Tensor {
+        let (n, k, _) = window.size3().expect("window must be [N, K, f]");
+        let mut h = Tensor::zeros([n, self.hidden], (Kind::Float, window.device()));
+        for i in 0..k {
+            let next = window.select(1, i).gru_cell(&h, &self.w_ih, &self.w_hh, Some(&self.b_ih), Some(&self.b_hh));
+            h = next.where_self(&valid.select(1, i).unsqueeze(1), &h);
+        }
+        self.head.forward(&h).tanh()
+    }
+}
+
+/// The configured context encoder.
+#[derive(Debug)]
+pub enum ContextEncoder {
+    Transformer(TransformerEncoder),
+    Gru(GruEncoder),
+}
+
+impl ContextEncoder {
+    pub fn new(p: nn::Path, feature_dim: i64, cfg: &EncoderConfig) -> ContextEncoder {
+        match cfg.kind {
+            EncoderKind::Transformer => ContextEncoder::Transformer(TransformerEncoder::new(p, feature_dim, cfg)),
+            EncoderKind::Gru => ContextEncoder::Gru(GruEncoder::new(p, feature_dim, cfg)),
+        }
+    }
+
+    /// z for each window: `[N, K, f]`, `[N, K]` → `[N, z_dim]`.
+    pub fn forward(&self, window: &Tensor, valid: &Tensor) -> Tensor {
+        match self {
+            ContextEncoder::Transformer(t) => t.forward(window, valid),
+            ContextEncoder::Gru(g) => g.forward(window, valid),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    fn encoders() -> Vec<(nn::VarStore, ContextEncoder)> {
+        [EncoderKind::Transformer, EncoderKind::Gru]
+            .into_iter()
+            .map(|kind| {
+                let vs = nn::VarStore::new(Device::Cpu);
+                let cfg = EncoderConfig { kind, context_len: 4, gru_hidden: 16, d_model: 16, heads: 2, ..Default::default() };
+                let e = ContextEncoder::new(vs.root() / "encoder", 5, &cfg);
+                (vs, e)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn windows_hold_exactly_the_earlier_transitions() {
+        let f = Tensor::arange(6, (Kind::Float, Device::Cpu)).view([1, 6, 1]) + 1.0;
+        let (w, v) = segment_windows(&f, 3);
+        assert_eq!(w.size(), [6, 3, 1]);
+        let w: Vec<f32> = Vec::try_from(w.reshape([-1])).unwrap();
+        let v: Vec<bool> = Vec::try_from(v.reshape([-1])).unwrap();
+        // t = 0: nothing seen; t = 2: transitions 0, 1; t = 5: transitions 2, 3, 4.
+        assert_eq!(&v[0..3], &[false, false, false]);
+        assert_eq!(&v[6..9], &[false, true, true]);
+        assert_eq!(&w[7..9], &[1.0, 2.0]);
+        assert_eq!(&w[15..18], &[3.0, 4.0, 5.0]);
+        assert!(v[15..18].iter().all(|&b| b));
+    }
+
+    #[test]
+    fn z_at_step_t_does_not_see_later_transitions() {
+        tch::manual_seed(1);
+        for (_vs, enc) in encoders() {
+            let seg = Tensor::randn([2, 8, 5], (Kind::Float, Device::Cpu));
+            let (w, v) = segment_windows(&seg, 4);
+            let z = enc.forward(&w, &v).view([2, 8, -1]);
+            // Change transitions 5.. : z at steps 0..=5 (which act before seeing them) is unchanged.
+            let changed = seg.copy();
+            let _ = changed.narrow(1, 5, 3).copy_(&Tensor::randn([2, 3, 5], (Kind::Float, Device::Cpu)));
+            let (w2, v2) = segment_windows(&changed, 4);
+            let z2 = enc.forward(&w2, &v2).view([2, 8, -1]);
+            assert!(bool::try_from(z.narrow(1, 0, 6).allclose(&z2.narrow(1, 0, 6), 1e-6, 1e-6, false)).unwrap(), "{enc:?}");
+            // ... and z at step 6 does change (the test can fail).
+            assert!(!bool::try_from(z.select(1, 6).allclose(&z2.select(1, 6), 1e-4, 1e-4, false)).unwrap());
+        }
+    }
+
+    #[test]
+    fn padding_is_ignored_for_short_histories() {
+        tch::manual_seed(2);
+        for (_vs, enc) in encoders() {
+            let w = Tensor::randn([3, 4, 5], (Kind::Float, Device::Cpu));
+            let v = Tensor::from_slice(&[false, false, true, true, false, false, false, true, false, false, false, false]).view([3, 4]);
+            let z = enc.forward(&w, &v);
+            // Garbage in the padded slots changes nothing.
+            let garbage = w.where_self(&v.unsqueeze(-1), &(Tensor::randn([3, 4, 5], (Kind::Float, Device::Cpu)) * 100.0));
+            let z2 = enc.forward(&garbage, &v);
+            assert!(bool::try_from(z.allclose(&z2, 1e-5, 1e-5, false)).unwrap(), "{enc:?}");
+            assert!(bool::try_from(z.isfinite().all()).unwrap());
+            // The empty window (t = 0) gives a finite z of the configured size.
+            assert_eq!(z.size(), [3, 16]);
+        }
+    }
+}

@@ -1,0 +1,296 @@
+//! Soft Actor-Critic for continuous actions, after CleanRL's `sac_continuous_action.py`:
+//! twin Q critics with Polyak targets, auto-tuned entropy with target -|A|, delayed actor updates
+//! (`policy_delay` actor steps every `policy_delay` critic steps), bootstrapping on truncation but
+//! not on termination.
+//!
+//! With `context_len > 0` it is the context-conditioned SAC of ReDM's adaptive policy (paper
+//! Algorithm 3): actor and critics take (s, z) with z = φ(window of the last K transitions). The
+//! encoder is trained through the critic loss; the actor reads a detached z (as in PEARL), and the
+//! target critic has a Polyak-averaged copy of the encoder.
+
+use crate::checkpoint;
+use crate::encoder::{ContextEncoder, EncoderConfig};
+use crate::nn::{polyak_update, TanhGaussianActor, TwinQ};
+use crate::rl::buffer::{Batch, ReplayBuffer};
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use tch::nn::{self, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    /// Hidden widths of actor and critics (CleanRL: 256 x 256).
+    pub hidden: Vec<i64>,
+    pub q_lr: f64,
+    pub policy_lr: f64,
+    pub batch_size: i64,
+    pub gamma: f64,
+    pub tau: f64,
+    /// Critic updates per round of (as many) actor updates.
+    pub policy_delay: u64,
+    /// Environment steps with uniform random actions before learning starts.
+    pub learning_starts: i64,
+    pub buffer_size: i64,
+    /// Tune α towards the target entropy -|A|; otherwise α stays at `alpha`.
+    pub autotune: bool,
+    pub alpha: f64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            hidden: vec![256, 256],
+            q_lr: 1e-3,
+            policy_lr: 3e-4,
+            batch_size: 256,
+            gamma: 0.99,
+            tau: 0.005,
+            policy_delay: 2,
+            learning_starts: 5000,
+            buffer_size: 1_000_000,
+            autotune: true,
+            alpha: 0.2,
+        }
+    }
+}
+
+/// Losses of one update (actor/alpha losses only on steps that updated the actor).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct SacStats {
+    pub critic_loss: f64,
+    pub q_mean: f64,
+    pub actor_loss: Option<f64>,
+    pub alpha: f64,
+    pub entropy: Option<f64>,
+}
+
+pub struct Sac {
+    pub actor_vs: nn::VarStore,
+    pub critic_vs: nn::VarStore,
+    target_vs: nn::VarStore,
+    alpha_vs: nn::VarStore,
+    pub actor: TanhGaussianActor,
+    critic: TwinQ,
+    target: TwinQ,
+    pub encoder: Option<ContextEncoder>,
+    target_encoder: Option<ContextEncoder>,
+    log_alpha: Tensor,
+    actor_opt: nn::Optimizer,
+    critic_opt: nn::Optimizer,
+    alpha_opt: nn::Optimizer,
+    target_entropy: f64,
+    pub cfg: SacConfig,
+    pub context_len: i64,
+    pub updates: u64,
+}
+
+impl Sac {
+    /// `encoder`: Some for the context-conditioned variant.
+    pub fn new(obs_dim: i64, act_dim: i64, action_bound: f64, cfg: &SacConfig, encoder: Option<&EncoderConfig>, device: Device) -> Result<Sac> {
+        let actor_vs = nn::VarStore::new(device);
+        let critic_vs = nn::VarStore::new(device);
+        let mut target_vs = nn::VarStore::new(device);
+        let alpha_vs = nn::VarStore::new(device);
+        let feature_dim = 2 * obs_dim + act_dim;
+        let z_dim = encoder.map(|e| e.z_dim).unwrap_or(0);
+        let input = obs_dim + z_dim;
+        let actor = TanhGaussianActor::new(actor_vs.root(), input, &cfg.hidden, act_dim, action_bound);
+        let critic = TwinQ::new(critic_vs.root(), input, act_dim, &cfg.hidden);
+        let target = TwinQ::new(target_vs.root(), input, act_dim, &cfg.hidden);
+        let enc = encoder.map(|e| ContextEncoder::new(critic_vs.root() / "encoder", feature_dim, e));
+        let target_enc = encoder.map(|e| ContextEncoder::new(target_vs.root() / "encoder", feature_dim, e));
+        target_vs.copy(&critic_vs)?;
+        let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(cfg.alpha.ln()));
+        Ok(Sac {
+            actor_opt: nn::Adam::default().build(&actor_vs, cfg.policy_lr)?,
+            critic_opt: nn::Adam::default().build(&critic_vs, cfg.q_lr)?,
+            alpha_opt: nn::Adam::default().build(&alpha_vs, cfg.q_lr)?,
+            actor_vs,
+            critic_vs,
+            target_vs,
+            alpha_vs,
+            actor,
+            critic,
+            target,
+            encoder: enc,
+            target_encoder: target_enc,
+            log_alpha,
+            target_entropy: -(act_dim as f64),
+            cfg: cfg.clone(),
+            context_len: encoder.map(|e| e.context_len).unwrap_or(0),
+            updates: 0,
+        })
+    }
+
+    pub fn alpha(&self) -> f64 {
+        f64::try_from(self.log_alpha.exp()).unwrap_or(f64::NAN)
+    }
+
+    /// Actor/critic input: obs, or [obs, z].
+    fn input(obs: &Tensor, z: Option<&Tensor>) -> Tensor {
+        match z {
+            Some(z) => Tensor::cat(&[obs, z], -1),
+            None => obs.shallow_clone(),
+        }
+    }
+
+    /// z for windows (None without encoder).
+    pub fn context(&self, window: Option<(&Tensor, &Tensor)>) -> Option<Tensor> {
+        match (&self.encoder, window) {
+            (Some(e), Some((w, v))) => Some(e.forward(w, v)),
+            _ => None,
+        }
+    }
+
+    /// Actions for a batch of observations (and their windows for the context variant), no grad.
+    pub fn act(&self, obs: &Tensor, window: Option<(&Tensor, &Tensor)>, deterministic: bool) -> Tensor {
+        tch::no_grad(|| {
+            let z = self.context(window);
+            let x = Self::input(obs, z.as_ref());
+            if deterministic {
+                self.actor.act_deterministic(&x)
+            } else {
+                self.actor.sample(&x).action
+            }
+        })
+    }
+
+    /// One SAC update on a minibatch from `buffer`.
+    pub fn update(&mut self, buffer: &ReplayBuffer) -> SacStats {
+        let batch = buffer.sample(self.cfg.batch_size, self.context_len);
+        self.update_on(&batch)
+    }
+
+    pub fn update_on(&mut self, b: &Batch) -> SacStats {
+        let alpha = self.log_alpha.exp().detach();
+        let ctx = b.context.as_ref();
+        // Target: r + γ (1 - terminated) (min Q'(s', a') - α log π(a'|s')), a' ~ π(s', z').
+        let y = tch::no_grad(|| {
+            let z_next = ctx.and_then(|c| self.encoder.as_ref().map(|e| e.forward(&c.next_window, &c.next_valid)));
+            let z_next_t = ctx.and_then(|c| self.target_encoder.as_ref().map(|e| e.forward(&c.next_window, &c.next_valid)));
+            let next = self.actor.sample(&Self::input(&b.next_obs, z_next.as_ref()));
+            let (q1, q2) = self.target.forward(&Self::input(&b.next_obs, z_next_t.as_ref()), &next.action);
+            let soft = q1.minimum(&q2) - &alpha * &next.log_prob;
+            &b.rew + (1.0 - &b.terminated) * self.cfg.gamma * soft
+        });
+        let z = ctx.and_then(|c| self.encoder.as_ref().map(|e| e.forward(&c.window, &c.valid)));
+        let x = Self::input(&b.obs, z.as_ref());
+        let (q1, q2) = self.critic.forward(&x, &b.act);
+        let critic_loss = q1.mse_loss(&y, tch::Reduction::Mean) + q2.mse_loss(&y, tch::Reduction::Mean);
+        self.critic_opt.backward_step(&critic_loss);
+        let mut stats = SacStats {
+            critic_loss: f64::try_from(&critic_loss).unwrap_or(f64::NAN),
+            q_mean: f64::try_from(q1.mean(Kind::Float)).unwrap_or(f64::NAN),
+            alpha: f64::try_from(&alpha).unwrap_or(f64::NAN),
+            ..Default::default()
+        };
+
+        if self.updates % self.cfg.policy_delay == 0 {
+            let x = x.detach();
+            for _ in 0..self.cfg.policy_delay {
+                let alpha = self.log_alpha.exp().detach();
+                let pi = self.actor.sample(&x);
+                let (q1, q2) = self.critic.forward(&x, &pi.action);
+                let actor_loss = (&alpha * &pi.log_prob - q1.minimum(&q2)).mean(Kind::Float);
+                self.actor_opt.backward_step(&actor_loss);
+                stats.actor_loss = Some(f64::try_from(&actor_loss).unwrap_or(f64::NAN));
+                let log_prob = pi.log_prob.detach();
+                stats.entropy = Some(-f64::try_from(log_prob.mean(Kind::Float)).unwrap_or(f64::NAN));
+                if self.cfg.autotune {
+                    let alpha_loss = (-self.log_alpha.exp() * (log_prob + self.target_entropy)).mean(Kind::Float);
+                    self.alpha_opt.backward_step(&alpha_loss);
+                }
+            }
+        }
+        polyak_update(&self.target_vs, &self.critic_vs, self.cfg.tau);
+        self.updates += 1;
+        stats
+    }
+
+    /// Networks, targets, log α and the update counter in one safetensors file.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let updates = Tensor::from_slice(&[self.updates as i64]);
+        checkpoint::save(path, &self.stores(), &[("updates", &updates)])
+    }
+
+    pub fn load(&mut self, path: &Path) -> Result<()> {
+        let updates = Tensor::zeros([1], (Kind::Int64, Device::Cpu));
+        checkpoint::load(path, &self.stores(), &[("updates", &updates)])?;
+        self.updates = i64::try_from(&updates)? as u64;
+        Ok(())
+    }
+
+    fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
+        [("actor", &self.actor_vs), ("critic", &self.critic_vs), ("target", &self.target_vs), ("alpha", &self.alpha_vs)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::encoder::EncoderKind;
+
+    fn filled_buffer() -> ReplayBuffer {
+        let mut b = ReplayBuffer::new(512, 3, 1, Device::Cpu);
+        for ep in 0..8 {
+            let n = 32;
+            let o = Tensor::randn([n, 3], (Kind::Float, Device::Cpu));
+            let a = Tensor::rand([n, 1], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+            let r = a.squeeze_dim(1) * -1.0;
+            let term = Tensor::zeros([n], (Kind::Float, Device::Cpu));
+            if ep % 2 == 0 {
+                let _ = term.get(n - 1).fill_(1.0);
+            }
+            b.push(&o, &a, &r, &(&o + 0.1), &term, true);
+        }
+        b
+    }
+
+    #[test]
+    fn save_load_gives_identical_actions_and_values_for_both_variants() {
+        for enc in [None, Some(EncoderConfig { kind: EncoderKind::Gru, context_len: 4, gru_hidden: 8, ..Default::default() })] {
+            tch::manual_seed(0);
+            let cfg = SacConfig { hidden: vec![16, 16], batch_size: 32, ..Default::default() };
+            let mut sac = Sac::new(3, 1, 2.0, &cfg, enc.as_ref(), Device::Cpu).unwrap();
+            let buf = filled_buffer();
+            for _ in 0..5 {
+                sac.update(&buf);
+            }
+            let d = tempfile::tempdir().unwrap();
+            let p = d.path().join("sac.safetensors");
+            sac.save(&p).unwrap();
+            let mut other = Sac::new(3, 1, 2.0, &cfg, enc.as_ref(), Device::Cpu).unwrap();
+            other.load(&p).unwrap();
+            assert_eq!(other.updates, 5);
+            assert_eq!(other.alpha(), sac.alpha());
+            let b = buf.sample(16, sac.context_len);
+            let win = b.context.as_ref().map(|c| (&c.window, &c.valid));
+            let a1 = sac.act(&b.obs, win, true);
+            let a2 = other.act(&b.obs, win, true);
+            assert!(bool::try_from(a1.allclose(&a2, 0.0, 0.0, false)).unwrap());
+            assert!(bool::try_from(a1.abs().le(2.0).all()).unwrap());
+        }
+    }
+
+    /// One-step problem: r = -a, every transition terminal, so Q*(s, a) = -a and the optimal
+    /// action is the lower bound. A few hundred updates must get there (and the critic close).
+    #[test]
+    fn learns_a_one_step_bandit() {
+        tch::manual_seed(1);
+        let cfg = SacConfig { hidden: vec![32, 32], batch_size: 128, q_lr: 3e-3, policy_lr: 3e-3, ..Default::default() };
+        let mut sac = Sac::new(3, 1, 1.0, &cfg, None, Device::Cpu).unwrap();
+        let mut b = ReplayBuffer::new(2048, 3, 1, Device::Cpu);
+        let n = 2048;
+        let o = Tensor::randn([n, 3], (Kind::Float, Device::Cpu));
+        let a = Tensor::rand([n, 1], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        b.push(&o, &a, &(a.squeeze_dim(1) * -1.0), &o, &Tensor::ones([n], (Kind::Float, Device::Cpu)), true);
+        for _ in 0..600 {
+            sac.update(&b);
+        }
+        let act = sac.act(&o.narrow(0, 0, 64), None, true);
+        let mean = f64::try_from(act.mean(Kind::Float)).unwrap();
+        assert!(mean < -0.8, "deterministic action {mean}");
+    }
+}
