@@ -23,6 +23,63 @@ pub fn median(xs: &[f64]) -> f64 {
     }
 }
 
+/// Runs a reference script with the venv's Python and returns its last stdout line as JSON.
+fn run_reference(script: &str, args: &[String]) -> Result<serde_json::Value> {
+    let python = crate::gym::venv_python()?;
+    let path = format!("{}/scripts/bench/{script}", env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new(&python)
+        .arg(&path)
+        .args(args)
+        .output()
+        .with_context(|| format!("running {} {path}", python.display()))?;
+    if !out.status.success() {
+        bail!("{path} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout.lines().last().ok_or_else(|| anyhow!("{path} printed nothing"))?;
+    serde_json::from_str(line).with_context(|| format!("{path} output {line:?}"))
+}
+
+/// Writes a benchmark's JSON and one-row markdown table into the run dir and prints the table.
+fn report(dir: &RunDir, name: &str, json: serde_json::Value, header: &str, row: &str) -> Result<()> {
+    write_json(&dir.path.join(format!("bench_{name}.json")), &json)?;
+    let cols = header.matches('|').count() - 1;
+    let md = format!("{header}\n|{}\n{row}\n", "---|".repeat(cols));
+    std::fs::write(dir.path.join(format!("bench_{name}.md")), &md)?;
+    println!("{md}\nwritten to {}", dir.path.display());
+    Ok(())
+}
+
+/// SAC update (batch 256, 256x256, HalfCheetah dims) against eager PyTorch (`scripts/bench/sac_update.py`).
+pub fn sac(threads: usize, updates: usize, repeats: usize, device: tch::Device, dir: &RunDir) -> Result<()> {
+    use crate::rl::buffer::ReplayBuffer;
+    use crate::rl::sac::{Sac, SacConfig};
+    use tch::{Kind, Tensor};
+    let (o, a, n) = (17i64, 6i64, 10_000i64);
+    let cfg = SacConfig::default();
+    let mut agent = Sac::new(o, a, 1.0, &cfg, None, device)?;
+    let mut buf = ReplayBuffer::new(n, o, a, device);
+    let opts = (Kind::Float, device);
+    buf.push(&Tensor::randn([n, o], opts), &(Tensor::rand([n, a], opts) * 2.0 - 1.0), &Tensor::randn([n], opts), &Tensor::randn([n, o], opts), &Tensor::zeros([n], opts), true);
+    for _ in 0..50 {
+        agent.update(&buf);
+    }
+    let mut rates = Vec::new();
+    for _ in 0..repeats {
+        let t0 = Instant::now();
+        for _ in 0..updates {
+            agent.update(&buf);
+        }
+        rates.push(updates as f64 / t0.elapsed().as_secs_f64());
+    }
+    let py = run_reference("sac_update.py", &["--updates".into(), updates.to_string(), "--repeats".into(), repeats.to_string(), "--threads".into(), threads.to_string()])?;
+    let py_rates: Vec<f64> = serde_json::from_value(py["updates_per_s"].clone())?;
+    let (r, p) = (median(&rates), median(&py_rates));
+    let json = serde_json::json!({"benchmark": "sac_update", "threads": threads, "batch": 256, "hidden": [256, 256], "obs": o, "act": a,
+        "redm_updates_per_s": rates, "pytorch_updates_per_s": py_rates, "redm_median": r, "pytorch_median": p, "ratio": r / p});
+    report(dir, "sac", json, "| kernel | threads | redm (updates/s) | eager PyTorch (updates/s) | ratio |", &format!("| SAC update, batch 256, 256x256, obs 17 / act 6 | {threads} | {r:.1} | {p:.1} | {:.2} |", r / p))
+}
+
 /// Bridge env steps/s against a plain Python loop (`scripts/bench/bridge.py`) on the same env.
 pub fn bridge(task: Task, param: f64, steps: usize, repeats: usize, rng: &mut StdRng, seed: u64, dir: &RunDir) -> Result<()> {
     let mut env = GymEnv::for_task(task, Some(param))?;
@@ -41,44 +98,13 @@ pub fn bridge(task: Task, param: f64, steps: usize, repeats: usize, rng: &mut St
         redm_rates.push(steps as f64 / t0.elapsed().as_secs_f64());
     }
 
-    let python = crate::gym::venv_python()?;
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/bench/bridge.py");
-    let out = std::process::Command::new(&python)
-        .args([script, "--env-id", task.gym_id(), "--param-name", task.param().name])
-        .args(["--param", &param.to_string(), "--steps", &steps.to_string()])
-        .args(["--repeats", &repeats.to_string(), "--seed", &seed.to_string()])
-        .env("OMP_NUM_THREADS", "1")
-        .output()
-        .with_context(|| format!("running {} {script}", python.display()))?;
-    if !out.status.success() {
-        bail!("{script} failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    }
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let line = stdout.lines().last().ok_or_else(|| anyhow!("{script} printed nothing"))?;
-    let parsed: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{script} output {line:?}"))?;
-    let py_rates: Vec<f64> = serde_json::from_value(parsed["steps_per_s"].clone())?;
-
+    let py = run_reference(
+        "bridge.py",
+        &["--env-id".into(), task.gym_id().into(), "--param-name".into(), task.param().name.into(), "--param".into(), param.to_string(), "--steps".into(), steps.to_string(), "--repeats".into(), repeats.to_string(), "--seed".into(), seed.to_string()],
+    )?;
+    let py_rates: Vec<f64> = serde_json::from_value(py["steps_per_s"].clone())?;
     let (redm, py) = (median(&redm_rates), median(&py_rates));
-    let report = serde_json::json!({
-        "benchmark": "bridge",
-        "env": task.gym_id(),
-        "param": param,
-        "steps": steps,
-        "repeats": repeats,
-        "redm_steps_per_s": redm_rates,
-        "python_steps_per_s": py_rates,
-        "redm_median": redm,
-        "python_median": py,
-        "ratio": redm / py,
-    });
-    write_json(&dir.path.join("bench_bridge.json"), &report)?;
-    let md = format!(
-        "| env | steps x repeats | redm bridge (steps/s) | plain Python loop (steps/s) | ratio |\n|---|---|---|---|---|\n| {} | {steps} x {repeats} | {redm:.0} | {py:.0} | {:.3} |\n",
-        task.gym_id(),
-        redm / py
-    );
-    std::fs::write(dir.path.join("bench_bridge.md"), &md)?;
-    println!("{md}");
-    println!("written to {}", dir.path.display());
-    Ok(())
+    let json = serde_json::json!({"benchmark": "bridge", "env": task.gym_id(), "param": param, "steps": steps, "repeats": repeats,
+        "redm_steps_per_s": redm_rates, "python_steps_per_s": py_rates, "redm_median": redm, "python_median": py, "ratio": redm / py});
+    report(dir, "bridge", json, "| env | steps x repeats | redm bridge (steps/s) | plain Python loop (steps/s) | ratio |", &format!("| {} | {steps} x {repeats} | {redm:.0} | {py:.0} | {:.3} |", task.gym_id(), redm / py))
 }

@@ -3,6 +3,10 @@
 //! `--set section.key=value` overrides applied on top. Errors name the file or override, the key,
 //! and what was expected.
 
+use crate::dynamics::DynamicsConfig;
+use crate::encoder::EncoderConfig;
+use crate::rl::ppo::PpoConfig;
+use crate::rl::sac::SacConfig;
 use crate::tasks::Task;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -14,6 +18,10 @@ use std::path::{Path, PathBuf};
 pub struct Config {
     pub run: RunConfig,
     pub eval: EvalConfig,
+    pub sac: SacConfig,
+    pub ppo: PpoConfig,
+    pub dynamics: DynamicsConfig,
+    pub encoder: EncoderConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -64,7 +72,14 @@ impl Default for EvalConfig {
 
 impl Default for Config {
     fn default() -> Self {
-        Config { run: RunConfig::default(), eval: EvalConfig::default() }
+        Config {
+            run: RunConfig::default(),
+            eval: EvalConfig::default(),
+            sac: SacConfig::default(),
+            ppo: PpoConfig::default(),
+            dynamics: DynamicsConfig::default(),
+            encoder: EncoderConfig::default(),
+        }
     }
 }
 

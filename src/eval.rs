@@ -6,17 +6,21 @@ use rand::rngs::StdRng;
 use rand::Rng;
 use serde::Serialize;
 
+/// Anything that acts in a real environment, one observation at a time.
+pub trait Actor {
+    /// Starts a new episode (context-based policies clear their history here).
+    fn reset(&mut self) {}
+    fn act(&mut self, obs: &[f32]) -> Vec<f32>;
+}
+
 /// Policies that `redm eval` can run.
 pub enum Policy {
     /// Uniform actions in [-bound, bound]^act_dim (the paper's "random policy" baseline).
     Random { act_dim: usize, bound: f64, rng: StdRng },
 }
 
-impl Policy {
-    /// Starts a new episode (context-based policies clear their history here).
-    pub fn reset(&mut self) {}
-
-    pub fn act(&mut self, _obs: &[f32]) -> Vec<f32> {
+impl Actor for Policy {
+    fn act(&mut self, _obs: &[f32]) -> Vec<f32> {
         match self {
             Policy::Random { act_dim, bound, rng } => {
                 (0..*act_dim).map(|_| rng.random_range(-*bound..=*bound) as f32).collect()
@@ -45,7 +49,7 @@ impl EvalResult {
 
 /// Runs `episodes` episodes; episode i is reset with seed `seed + i`, so two evaluations with the
 /// same seed see the same initial states.
-pub fn evaluate(env: &mut dyn Env, policy: &mut Policy, episodes: usize, seed: u64) -> Result<EvalResult> {
+pub fn evaluate(env: &mut dyn Env, policy: &mut dyn Actor, episodes: usize, seed: u64) -> Result<EvalResult> {
     let bar = crate::run::progress(episodes as u64, "eval");
     let (mut returns, mut lengths) = (Vec::new(), Vec::new());
     for i in 0..episodes {

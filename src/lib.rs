@@ -10,6 +10,7 @@
 //! - [`rl`]: SAC (`rl::sac`), PPO (`rl::ppo`), replay buffers (`rl::buffer`)
 //! - [`checkpoint`]: atomic safetensors checkpoints of several VarStores
 //! - [`eval`]: policy evaluation in real environments
+//! - [`experiments`]: `redm experiment NAME`, runs that train for real and write their numbers
 //! - [`bench`]: side-by-side benchmarks against reference implementations
 
 pub mod bench;
@@ -18,6 +19,7 @@ pub mod config;
 pub mod dynamics;
 pub mod encoder;
 pub mod eval;
+pub mod experiments;
 pub mod gym;
 pub mod nn;
 pub mod rl;

@@ -104,8 +104,20 @@ enum Command {
     },
     /// Reproduce one of the paper's experiments (zero-data, ablation, limited-data, mismatch, finetune).
     Experiment {
-        /// Experiment name.
+        /// sac-online, ppo-online, dynamics-fit (building blocks); zero-data, ablation,
+        /// limited-data, mismatch, finetune (the paper's tables).
         name: String,
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Comma-separated seeds, one run each.
+        #[arg(long, default_value = "0")]
+        seeds: String,
+        /// Env steps per run (online learners) or transitions (dynamics-fit); default per experiment.
+        #[arg(long)]
+        steps: Option<i64>,
+        /// Evaluate every this many env steps (default: a tenth of the run).
+        #[arg(long)]
+        eval_every: Option<i64>,
         /// Small settings that finish in minutes (pipeline check, not the score).
         #[arg(long)]
         quick: bool,
@@ -121,6 +133,15 @@ enum Command {
 
 #[derive(Subcommand)]
 enum Bench {
+    /// One SAC update (batch 256, 256x256 MLPs, HalfCheetah dims) vs eager PyTorch, updates/s.
+    Sac {
+        /// Updates per repeat.
+        #[arg(long, default_value_t = 500)]
+        updates: usize,
+        /// Repeats (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
     /// Env steps/s through the pyo3 bridge vs a plain Python loop on the same env.
     Bridge {
         #[command(flatten)]
@@ -173,7 +194,7 @@ fn real_main(cli: Cli) -> Result<()> {
     let common = &cli.common;
     let task_args = match &cli.command {
         Command::Train { task, .. } | Command::Eval { task, .. } | Command::Finetune { task, .. } => Some(task),
-        Command::Collect { task, .. } => Some(task),
+        Command::Collect { task, .. } | Command::Experiment { task, .. } => Some(task),
         Command::Bench { which: Bench::Bridge { task, .. } } => Some(task),
         _ => None,
     };
@@ -187,7 +208,7 @@ fn real_main(cli: Cli) -> Result<()> {
         }
     }
     let config = Config::load(common.config.as_deref(), &ov)?;
-    run::setup_torch(&config)?;
+    let device = run::setup_torch(&config)?;
 
     match cli.command {
         Command::Envs => {
@@ -228,6 +249,11 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("written to {}", dir.path.join("eval.json").display());
             Ok(())
         }
+        Command::Bench { which: Bench::Sac { updates, repeats } } => {
+            run::seed_everything(config.run.seed);
+            let dir = RunDir::create(&config, "bench-sac")?;
+            redm::bench::sac(tch::get_num_threads() as usize, updates, repeats, device, &dir)
+        }
         Command::Bench { which: Bench::Bridge { steps, repeats, .. } } => {
             let task = config.run.task;
             let mut rng = run::seed_everything(config.run.seed);
@@ -238,7 +264,14 @@ fn real_main(cli: Cli) -> Result<()> {
         Command::Export { .. } => not_yet("TorchScript export", 6),
         Command::Finetune { .. } => not_yet("online fine-tuning", 6),
         Command::Collect { .. } => not_yet("dataset collection", 5),
-        Command::Experiment { name, .. } => not_yet(&format!("experiment `{name}`"), 4),
+        Command::Experiment { name, seeds, steps, eval_every, quick, .. } => {
+            let seeds = seeds
+                .split(',')
+                .map(|s| s.trim().parse::<u64>().map_err(|e| anyhow::anyhow!("--seeds {seeds}: `{s}` is not a seed: {e}")))
+                .collect::<Result<Vec<_>>>()?;
+            let args = redm::experiments::ExperimentArgs { seeds, steps, eval_every, quick };
+            redm::experiments::run(&name, &config, &args, device)
+        }
     }
 }
 

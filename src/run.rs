@@ -110,6 +110,15 @@ impl RunDir {
         Ok(RunDir { path })
     }
 
+    /// A sub-run (e.g. one seed of an experiment) with the same layout, inside this one.
+    pub fn child(&self, name: &str) -> Result<RunDir> {
+        let path = self.path.join(name);
+        for sub in ["checkpoints", "export", "plots"] {
+            std::fs::create_dir_all(path.join(sub)).with_context(|| format!("creating {}", path.join(sub).display()))?;
+        }
+        Ok(RunDir { path })
+    }
+
     pub fn metrics(&self) -> Result<MetricsWriter> {
         MetricsWriter::create(&self.path)
     }

@@ -10,11 +10,19 @@
 
 use crate::checkpoint;
 use crate::encoder::{ContextEncoder, EncoderConfig};
+use crate::eval::{evaluate, Actor};
+use crate::gym::{Env, GymEnv};
 use crate::nn::{polyak_update, TanhGaussianActor, TwinQ};
+use crate::record;
 use crate::rl::buffer::{Batch, ReplayBuffer};
+use crate::rl::{log_eval, OnlineReport, OnlineSpec};
+use crate::run::RunDir;
 use anyhow::Result;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::time::Instant;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
@@ -196,9 +204,10 @@ impl Sac {
                 let actor_loss = (&alpha * &pi.log_prob - q1.minimum(&q2)).mean(Kind::Float);
                 self.actor_opt.backward_step(&actor_loss);
                 stats.actor_loss = Some(f64::try_from(&actor_loss).unwrap_or(f64::NAN));
-                let log_prob = pi.log_prob.detach();
-                stats.entropy = Some(-f64::try_from(log_prob.mean(Kind::Float)).unwrap_or(f64::NAN));
+                stats.entropy = Some(-f64::try_from(pi.log_prob.mean(Kind::Float)).unwrap_or(f64::NAN));
                 if self.cfg.autotune {
+                    // CleanRL resamples from the updated actor for the temperature loss.
+                    let log_prob = tch::no_grad(|| self.actor.sample(&x).log_prob);
                     let alpha_loss = (-self.log_alpha.exp() * (log_prob + self.target_entropy)).mean(Kind::Float);
                     self.alpha_opt.backward_step(&alpha_loss);
                 }
@@ -225,6 +234,79 @@ impl Sac {
     fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
         [("actor", &self.actor_vs), ("critic", &self.critic_vs), ("target", &self.target_vs), ("alpha", &self.alpha_vs)]
     }
+}
+
+/// The deterministic (mean) action of a plain SAC policy, one observation at a time.
+pub struct SacEvalActor<'a> {
+    pub sac: &'a Sac,
+    pub device: Device,
+}
+
+impl Actor for SacEvalActor<'_> {
+    fn act(&mut self, obs: &[f32]) -> Vec<f32> {
+        let x = Tensor::from_slice(obs).to_device(self.device).unsqueeze(0);
+        Vec::<f32>::try_from(self.sac.act(&x, None, true).view([-1])).unwrap_or_default()
+    }
+}
+
+/// Online SAC through the bridge (CleanRL's loop: uniform random actions for `learning_starts`
+/// steps, then one update per env step). Evaluates the deterministic policy every `eval_every`
+/// steps, writes metrics as it goes and the final checkpoint to `checkpoints/sac.safetensors`.
+pub fn train_online(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir) -> Result<(Sac, OnlineReport)> {
+    let task = spec.task;
+    let mut env = GymEnv::for_task(task, spec.param)?;
+    let mut eval_env = GymEnv::for_task(task, spec.param)?;
+    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    let bound = task.action_bound();
+    let mut sac = Sac::new(o, a, bound, cfg, None, spec.device)?;
+    let mut buffer = ReplayBuffer::new(cfg.buffer_size.min(spec.total_steps), o, a, spec.device);
+    let mut rng = StdRng::seed_from_u64(spec.seed ^ 0x5AC);
+    let mut metrics = run.metrics()?;
+    let mut report = OnlineReport::new();
+    let bar = crate::run::progress(spec.total_steps as u64, "sac");
+    let start = Instant::now();
+    let row = |v: &[f32]| Tensor::from_slice(v).to_device(spec.device).unsqueeze(0);
+    let mut obs = env.reset(Some(spec.seed))?;
+    let (mut ep_ret, mut ep_len, mut episodes) = (0.0, 0, 0);
+    let mut last = SacStats::default();
+    let mut learn_time = 0.0;
+    for step in 1..=spec.total_steps {
+        let action: Vec<f32> = if step <= cfg.learning_starts {
+            (0..a).map(|_| rng.random_range(-bound..=bound) as f32).collect()
+        } else {
+            Vec::try_from(sac.act(&row(&obs), None, false).view([-1]))?
+        };
+        let st = env.step(&action)?;
+        report.env_steps = step;
+        buffer.push(&row(&obs), &row(&action), &Tensor::from_slice(&[st.reward as f32]), &row(&st.obs), &Tensor::from_slice(&[st.terminated as i32 as f32]), st.done());
+        ep_ret += st.reward;
+        ep_len += 1;
+        if st.done() {
+            episodes += 1;
+            metrics.log(&record! {"env_step" => step, "episode" => episodes, "episode_return" => ep_ret, "episode_length" => ep_len})?;
+            bar.set_message(format!("episode return {ep_ret:.1}"));
+            (ep_ret, ep_len) = (0.0, 0);
+            obs = env.reset(None)?;
+        } else {
+            obs = st.obs;
+        }
+        if step > cfg.learning_starts {
+            let t = Instant::now();
+            last = sac.update(&buffer);
+            learn_time += t.elapsed().as_secs_f64();
+        }
+        if step % spec.eval_every == 0 || step == spec.total_steps {
+            let res = evaluate(&mut eval_env, &mut SacEvalActor { sac: &sac, device: spec.device }, spec.eval_episodes, spec.seed + 10_000)?;
+            log_eval(&mut metrics, &mut report, &res, spec.threshold, start, sac.updates as usize)?;
+            metrics.log(&record! {"env_step" => step, "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "actor_loss" => last.actor_loss, "alpha" => last.alpha, "entropy" => last.entropy})?;
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    report.wall_s = start.elapsed().as_secs_f64();
+    report.updates_per_s = sac.updates as f64 / learn_time.max(1e-9);
+    sac.save(&run.path.join("checkpoints").join("sac.safetensors"))?;
+    Ok((sac, report))
 }
 
 #[cfg(test)]

@@ -1,0 +1,262 @@
+//! `redm experiment NAME`: experiments that train for real and write their numbers to files.
+//! Each writes `summary.json`, `summary.md` and PNG plots into its own run directory
+//! (`runs/<task>/experiment-<name>/<UTC time>_s<first seed>/`), one sub-directory per seed.
+
+use crate::config::Config;
+use crate::dynamics::GaussianEnsemble;
+use crate::gym::{Env, GymEnv};
+use crate::rl::{ppo, sac, OnlineReport, OnlineSpec};
+use crate::run::{self, write_json, RunDir};
+use crate::tasks::Task;
+use anyhow::{bail, Context, Result};
+use rand::{Rng, SeedableRng};
+use serde_json::json;
+use std::path::Path;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// Options shared by the experiments (from the command line).
+#[derive(Clone, Debug)]
+pub struct ExperimentArgs {
+    pub seeds: Vec<u64>,
+    /// Env steps (online learners) or transitions (dynamics fit); None: the experiment's default.
+    pub steps: Option<i64>,
+    pub eval_every: Option<i64>,
+    pub quick: bool,
+}
+
+pub const NAMES: &[&str] = &["sac-online", "ppo-online", "dynamics-fit", "zero-data", "ablation", "limited-data", "mismatch", "finetune"];
+
+pub fn run(name: &str, config: &Config, args: &ExperimentArgs, device: Device) -> Result<()> {
+    match name {
+        "sac-online" | "ppo-online" => online(name, config, args, device),
+        "dynamics-fit" => dynamics_fit(config, args, device),
+        "zero-data" | "ablation" => bail!("experiment `{name}` is not yet implemented (issue #4)"),
+        "limited-data" | "mismatch" => bail!("experiment `{name}` is not yet implemented (issue #5)"),
+        "finetune" => bail!("experiment `{name}` is not yet implemented (issue #6)"),
+        other => bail!("unknown experiment `{other}`; expected one of {}", NAMES.join(", ")),
+    }
+}
+
+/// The return the issue asks each online learner to reach on each task.
+fn threshold(name: &str, task: Task) -> Option<f64> {
+    match (name, task) {
+        ("sac-online", Task::InvertedPendulum) => Some(950.0),
+        ("sac-online", Task::HalfCheetah) => Some(3000.0),
+        ("ppo-online", Task::InvertedPendulum) => Some(900.0),
+        _ => None,
+    }
+}
+
+fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len().max(1) as f64;
+    let m = xs.iter().sum::<f64>() / n;
+    (m, (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt())
+}
+
+/// Draws a PNG from a plot spec with `scripts/plot.py` (spec kept next to it as JSON).
+pub fn plot(spec: &serde_json::Value, png: &Path) -> Result<()> {
+    let spec_path = png.with_extension("json");
+    write_json(&spec_path, spec)?;
+    let python = crate::gym::venv_python()?;
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/plot.py");
+    let out = std::process::Command::new(&python).args([script]).arg(&spec_path).arg(png).output().with_context(|| format!("running {script}"))?;
+    if !out.status.success() {
+        bail!("{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    Ok(())
+}
+
+/// Evaluation curve (env_step, eval_return_mean) of one seed's metrics.jsonl.
+fn eval_curve(dir: &Path) -> Result<(Vec<f64>, Vec<f64>)> {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
+    let (mut x, mut y) = (vec![], vec![]);
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line)?;
+        if let (Some(s), Some(r)) = (v["env_step"].as_f64(), v["eval_return_mean"].as_f64()) {
+            x.push(s);
+            y.push(r);
+        }
+    }
+    Ok((x, y))
+}
+
+/// Online SAC or PPO through the bridge, one run per seed, learning curves and a summary table.
+fn online(name: &str, config: &Config, args: &ExperimentArgs, device: Device) -> Result<()> {
+    let task = config.run.task;
+    let default_steps = match (name, task) {
+        ("sac-online", Task::HalfCheetah) => 100_000,
+        ("sac-online", _) => 30_000,
+        _ => 500_000,
+    };
+    let total = args.steps.unwrap_or(if args.quick { 3_000 } else { default_steps });
+    let eval_every = args.eval_every.unwrap_or((total / 10).max(1));
+    let mut cfg = config.clone();
+    cfg.run.seed = args.seeds[0];
+    if args.quick {
+        cfg.sac.learning_starts = cfg.sac.learning_starts.min(total / 3);
+        cfg.ppo.rollout_steps = cfg.ppo.rollout_steps.min(512);
+    }
+    let exp = RunDir::create(&cfg, &format!("experiment-{name}"))?;
+    let thr = threshold(name, task);
+    let mut rows: Vec<(u64, OnlineReport)> = Vec::new();
+    let mut series = Vec::new();
+    for &seed in &args.seeds {
+        run::seed_everything(seed);
+        let dir = exp.child(&format!("seed_{seed}"))?;
+        let spec = OnlineSpec { task, param: config.run.param, total_steps: total, eval_every, eval_episodes: config.eval.episodes, threshold: thr, seed, device };
+        let report = match name {
+            "sac-online" => sac::train_online(&spec, &cfg.sac, &dir)?.1,
+            _ => ppo::train_online(&spec, &cfg.ppo, &dir)?,
+        };
+        eprintln!("{name} {task} seed {seed}: final eval {:.1} ± {:.1}, best {:.1}, {:.0} s", report.final_eval_mean, report.final_eval_std, report.best_eval_mean, report.wall_s);
+        let (x, y) = eval_curve(&dir.path)?;
+        series.push(json!({"label": format!("seed {seed}"), "x": x, "y": y}));
+        rows.push((seed, report));
+    }
+    let finals: Vec<f64> = rows.iter().map(|(_, r)| r.final_eval_mean).collect();
+    let (m, s) = mean_std(&finals);
+    let mut md = format!(
+        "# {name} on {} ({})\n\n{total} env steps per seed, evaluation every {eval_every} steps with {} deterministic episodes; threshold {}.\n\n| seed | final eval return | best eval return | steps to threshold | wall (s) | updates/s |\n|---|---|---|---|---|---|\n",
+        task.gym_id(),
+        config.run.param.map(|p| format!("{} = {p}", task.param().name)).unwrap_or_else(|| "stock parameter".into()),
+        config.eval.episodes,
+        thr.map(|t| t.to_string()).unwrap_or_else(|| "-".into())
+    );
+    for (seed, r) in &rows {
+        md += &format!(
+            "| {seed} | {:.1} ± {:.1} | {:.1} | {} | {:.0} | {:.1} |\n",
+            r.final_eval_mean,
+            r.final_eval_std,
+            r.best_eval_mean,
+            r.steps_to_threshold.map(|s| s.to_string()).unwrap_or_else(|| "not reached".into()),
+            r.wall_s,
+            r.updates_per_s
+        );
+    }
+    md += &format!("\nMean over seeds of the final evaluation: {m:.1} ± {s:.1}.\n");
+    write_json(&exp.path.join("summary.json"), &json!({"experiment": name, "task": task.name(), "env_steps": total, "seeds": args.seeds, "runs": rows.iter().map(|(s, r)| json!({"seed": s, "report": r})).collect::<Vec<_>>()}))?;
+    std::fs::write(exp.path.join("summary.md"), &md)?;
+    plot(&json!({"title": format!("{name}: {}", task.gym_id()), "xlabel": "env steps", "ylabel": "eval return", "series": series}), &exp.path.join("plots").join("learning_curve.png"))?;
+    println!("{md}\nwritten to {}", exp.path.display());
+    Ok(())
+}
+
+/// Collects `n` transitions with uniform random actions; also returns episode ids for rollouts.
+fn collect_random(task: Task, param: Option<f64>, n: i64, seed: u64) -> Result<(Tensor, Tensor, Tensor, Tensor, Vec<i64>)> {
+    let mut env = GymEnv::for_task(task, param)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let b = task.action_bound() as f32;
+    let (mut s, mut a, mut r, mut s2, mut ep): (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<i64>) = Default::default();
+    let mut obs = env.reset(Some(seed))?;
+    let mut episode = 0;
+    for _ in 0..n {
+        let act: Vec<f32> = (0..task.act_dim()).map(|_| rng.random_range(-b..=b)).collect();
+        let st = env.step(&act)?;
+        s.extend(&obs);
+        a.extend(&act);
+        r.push(st.reward as f32);
+        s2.extend(&st.obs);
+        ep.push(episode);
+        obs = if st.done() {
+            episode += 1;
+            env.reset(None)?
+        } else {
+            st.obs
+        };
+    }
+    let (o, ad) = (task.obs_dim() as i64, task.act_dim() as i64);
+    Ok((Tensor::from_slice(&s).view([n, o]), Tensor::from_slice(&a).view([n, ad]), Tensor::from_slice(&r), Tensor::from_slice(&s2).view([n, o]), ep))
+}
+
+
+/// Supervised Gaussian ensemble on random transitions: holdout MSE / NLL and the open-loop
+/// rollout error of the elites over `horizon` steps on fresh real trajectories.
+fn dynamics_fit(config: &Config, args: &ExperimentArgs, device: Device) -> Result<()> {
+    let task = config.run.task;
+    let n = args.steps.unwrap_or(if args.quick { 2_000 } else { 50_000 });
+    let horizon = 20i64;
+    let mut cfg = config.clone();
+    cfg.run.seed = args.seeds[0];
+    if args.quick {
+        cfg.dynamics.max_epochs = 5;
+    }
+    cfg.dynamics.predict_reward = task.forward_proxy().is_some();
+    let exp = RunDir::create(&cfg, "experiment-dynamics-fit")?;
+    let mut rows = Vec::new();
+    let mut curves = Vec::new();
+    for &seed in &args.seeds {
+        let mut rng = run::seed_everything(seed);
+        let dir = exp.child(&format!("seed_{seed}"))?;
+        let t0 = Instant::now();
+        let (s, a, r, s2, _) = collect_random(task, config.run.param, n, seed)?;
+        let collect_s = t0.elapsed().as_secs_f64();
+        let (s, a, r, s2) = (s.to_device(device), a.to_device(device), r.to_device(device), s2.to_device(device));
+        let mut model = GaussianEnsemble::new(task.obs_dim() as i64, task.act_dim() as i64, &cfg.dynamics, device)?;
+        let t1 = Instant::now();
+        let rep = model.fit(&s, &a, &s2, Some(&r).filter(|_| model.predict_reward), &cfg.dynamics, &mut rng)?;
+        let fit_s = t1.elapsed().as_secs_f64();
+        model.save(&dir.path.join("checkpoints").join("dynamics.safetensors"))?;
+        // Open-loop rollouts on fresh trajectories: start from real s_0, feed the real actions.
+        let trajs = 50i64;
+        let (ts, ta, _, ts2, ep) = collect_random(task, config.run.param, trajs * (horizon + 40), seed + 1_000)?;
+        let mut starts = Vec::new();
+        let mut i = 0usize;
+        while i + horizon as usize <= ep.len() && (starts.len() as i64) < trajs {
+            if ep[i] == ep[i + horizon as usize - 1] {
+                starts.push(i as i64);
+                i += horizon as usize;
+            } else {
+                i += 1;
+            }
+        }
+        let std = s.std_dim(0, false, false).clamp_min(1e-6);
+        let elites = Tensor::from_slice(&model.elites()).to_device(device);
+        let idx = Tensor::from_slice(&starts).to_device(device);
+        let (ts, ta, ts2) = (ts.to_device(device), ta.to_device(device), ts2.to_device(device));
+        let mut state = ts.index_select(0, &idx);
+        let mut errs = Vec::new();
+        tch::no_grad(|| {
+            for k in 0..horizon {
+                let ik = &idx + k;
+                let (next, _) = model.sample(&state, &ta.index_select(0, &ik), true);
+                state = next.index_select(0, &elites).mean_dim(0, false, Kind::Float);
+                let truth = ts2.index_select(0, &ik);
+                errs.push(f64::try_from(((&state - truth) / &std).square().mean(Kind::Float)).unwrap_or(f64::NAN));
+            }
+        });
+        eprintln!("dynamics-fit {task} seed {seed}: {} epochs, holdout mse(std) {:.4}, nll {:.3}, 20-step error {:.3}", rep.epochs, rep.holdout_mse_standardised, rep.holdout_nll, errs.last().copied().unwrap_or(f64::NAN));
+        curves.push(json!({"label": format!("seed {seed}"), "x": (1..=horizon).collect::<Vec<_>>(), "y": errs}));
+        let row = json!({"seed": seed, "fit": rep, "rollout_error": errs, "rollout_trajectories": starts.len(), "collect_s": collect_s, "fit_s": fit_s,
+            "samples_per_s": (rep.train_samples as f64 * rep.epochs as f64) / fit_s});
+        write_json(&dir.path.join("result.json"), &row)?;
+        rows.push(row);
+    }
+    let mut md = format!(
+        "# dynamics-fit on {}\n\n{n} uniform-random transitions per seed; ensemble {} members / {} elites, hidden {:?}, swish; OfflineRL-Kit recipe.\n\n| seed | epochs | holdout MSE (standardised Δs) | holdout NLL / dim | 1-step rollout err | 20-step rollout err | fit (s) | samples/s |\n|---|---|---|---|---|---|---|---|\n",
+        task.gym_id(),
+        cfg.dynamics.members,
+        cfg.dynamics.elites,
+        cfg.dynamics.hidden
+    );
+    for r in &rows {
+        let e = r["rollout_error"].as_array().cloned().unwrap_or_default();
+        md += &format!(
+            "| {} | {} | {:.4} | {:.3} | {:.4} | {:.3} | {:.0} | {:.0} |\n",
+            r["seed"],
+            r["fit"]["epochs"],
+            r["fit"]["holdout_mse_standardised"].as_f64().unwrap_or(f64::NAN),
+            r["fit"]["holdout_nll"].as_f64().unwrap_or(f64::NAN),
+            e.first().and_then(|v| v.as_f64()).unwrap_or(f64::NAN),
+            e.last().and_then(|v| v.as_f64()).unwrap_or(f64::NAN),
+            r["fit_s"].as_f64().unwrap_or(f64::NAN),
+            r["samples_per_s"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    md += "\nRollout error: mean over dimensions and trajectories of the squared error of the elites' mean prediction, in units of the data's per-dimension state std, after k open-loop steps with the real actions.\n";
+    write_json(&exp.path.join("summary.json"), &json!({"experiment": "dynamics-fit", "task": task.name(), "transitions": n, "runs": rows}))?;
+    std::fs::write(exp.path.join("summary.md"), &md)?;
+    plot(&json!({"title": format!("open-loop rollout error, {}", task.gym_id()), "xlabel": "rollout step", "ylabel": "MSE (standardised state)", "logy": true, "series": curves}), &exp.path.join("plots").join("rollout_error.png"))?;
+    println!("{md}\nwritten to {}", exp.path.display());
+    Ok(())
+}

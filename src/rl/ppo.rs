@@ -1,0 +1,478 @@
+//! Proximal Policy Optimization with a Gaussian policy, after CleanRL's `ppo_continuous_action.py`:
+//! GAE(γ, λ), clipped surrogate, clipped value loss, advantage normalisation, global-norm gradient
+//! clipping, minibatch epochs and an optional KL early stop. Truncated episodes are bootstrapped
+//! with the value of their final observation (as SB3 does), terminated ones are not.
+//!
+//! The update is written against [`GaussianPolicy`], so the "agent" can be a dynamics model: ReDM
+//! (paper Algorithm 2) trains a candidate model as the PPO policy whose observation is (s, a) and
+//! whose action is Δs.
+
+use crate::eval::{evaluate, Actor};
+use crate::gym::{Env, GymEnv};
+use crate::nn::{gaussian_log_prob, Activation, LinearInit, Mlp};
+use crate::record;
+use crate::rl::{log_eval, OnlineReport, OnlineSpec};
+use crate::run::RunDir;
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+use tch::nn::{self, Module, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Policy and value widths (CleanRL: 64 x 64 tanh).
+    pub hidden: Vec<i64>,
+    pub lr: f64,
+    /// Anneal the learning rate linearly to 0 over training.
+    pub anneal_lr: bool,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    pub clip_coef: f64,
+    pub clip_vloss: bool,
+    pub norm_adv: bool,
+    pub ent_coef: f64,
+    pub vf_coef: f64,
+    pub max_grad_norm: f64,
+    pub update_epochs: usize,
+    pub minibatches: i64,
+    /// Stop the epochs of an update once the approximate KL exceeds this (None: never).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_kl: Option<f64>,
+    /// Online training: environment steps per rollout, and observation / reward normalisation
+    /// (CleanRL's NormalizeObservation / NormalizeReward wrappers, clipped at ±10).
+    pub rollout_steps: i64,
+    pub normalize_obs: bool,
+    pub normalize_reward: bool,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            hidden: vec![64, 64],
+            lr: 3e-4,
+            anneal_lr: true,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_coef: 0.2,
+            clip_vloss: true,
+            norm_adv: true,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            update_epochs: 10,
+            minibatches: 32,
+            target_kl: None,
+            rollout_steps: 2048,
+            normalize_obs: true,
+            normalize_reward: true,
+        }
+    }
+}
+
+/// A diagonal Gaussian policy: mean and log-std of the action for a batch of observations.
+pub trait GaussianPolicy {
+    fn dist(&self, obs: &Tensor) -> (Tensor, Tensor);
+}
+
+/// CleanRL's actor: `actor_mean` MLP (orthogonal init, gain 0.01 on the last layer) and a
+/// state-independent `actor_logstd` parameter.
+pub struct GaussianMlpPolicy {
+    pub mean: Mlp,
+    pub log_std: Tensor,
+}
+
+impl GaussianMlpPolicy {
+    pub fn new(p: nn::Path, obs_dim: i64, act_dim: i64, hidden: &[i64]) -> GaussianMlpPolicy {
+        let gain = 2f64.sqrt();
+        GaussianMlpPolicy {
+            mean: Mlp::new(&p / "actor_mean", obs_dim, hidden, act_dim, Activation::Tanh, LinearInit::Orthogonal { gain }, LinearInit::Orthogonal { gain: 0.01 }),
+            log_std: p.var("actor_logstd", &[1, act_dim], nn::Init::Const(0.0)),
+        }
+    }
+}
+
+impl GaussianPolicy for GaussianMlpPolicy {
+    fn dist(&self, obs: &Tensor) -> (Tensor, Tensor) {
+        let mean = self.mean.forward(obs);
+        let log_std = self.log_std.expand_as(&mean);
+        (mean, log_std)
+    }
+}
+
+/// CleanRL's critic: MLP with orthogonal init, gain 1 on the output.
+pub fn value_net(p: nn::Path, obs_dim: i64, hidden: &[i64]) -> Mlp {
+    Mlp::new(p, obs_dim, hidden, 1, Activation::Tanh, LinearInit::Orthogonal { gain: 2f64.sqrt() }, LinearInit::Orthogonal { gain: 1.0 })
+}
+
+/// Summed log-density of `actions` under N(mean, exp(log_std)²), [B].
+pub fn log_prob(actions: &Tensor, mean: &Tensor, log_std: &Tensor) -> Tensor {
+    gaussian_log_prob(actions, mean, log_std).sum_dim_intlist(-1, false, Kind::Float)
+}
+
+/// Generalised advantage estimation over time-major `[T, N]` tensors.
+///
+/// `next_values[t]` is V(s_{t+1}) of the *actual* next state of step t, also where the episode was
+/// truncated there (bootstrap); `terminated[t]` zeroes the bootstrap; `dones[t]` (terminated or
+/// truncated) stops the advantage recursion. Returns (advantages, returns = advantages + values).
+pub fn gae(rewards: &Tensor, values: &Tensor, next_values: &Tensor, terminated: &Tensor, dones: &Tensor, gamma: f64, lambda: f64) -> (Tensor, Tensor) {
+    let t_len = rewards.size()[0];
+    let not_terminal: Tensor = 1.0 - terminated;
+    let delta: Tensor = rewards + next_values * not_terminal * gamma - values;
+    let mut adv = Vec::with_capacity(t_len as usize);
+    let mut last = delta.get(t_len - 1).zeros_like();
+    for t in (0..t_len).rev() {
+        let carry: Tensor = 1.0 - dones.get(t);
+        last = delta.get(t) + carry * (gamma * lambda) * &last;
+        adv.push(last.shallow_clone());
+    }
+    adv.reverse();
+    let adv = Tensor::stack(&adv, 0);
+    let returns = &adv + values;
+    (adv, returns)
+}
+
+/// A flattened batch for [`update`].
+pub struct PpoBatch {
+    pub obs: Tensor,
+    pub actions: Tensor,
+    pub log_probs: Tensor,
+    pub advantages: Tensor,
+    pub returns: Tensor,
+    pub values: Tensor,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PpoStats {
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_frac: f64,
+    pub epochs: usize,
+}
+
+/// Scales all gradients so their global L2 norm is at most `max`; returns the norm before.
+pub fn clip_grad_norm(params: &[Tensor], max: f64) -> f64 {
+    let grads: Vec<Tensor> = params.iter().map(|p| p.grad()).filter(|g| g.defined()).collect();
+    if grads.is_empty() {
+        return 0.0;
+    }
+    let total = Tensor::stack(&grads.iter().map(|g| g.norm()).collect::<Vec<_>>(), 0).norm();
+    let norm = f64::try_from(&total).unwrap_or(f64::NAN);
+    let scale = max / (norm + 1e-6);
+    if scale < 1.0 {
+        tch::no_grad(|| {
+            for mut g in grads {
+                let _ = g.g_mul_scalar_(scale);
+            }
+        });
+    }
+    norm
+}
+
+/// PPO epochs over `batch`. `params` are all trainable tensors of policy and value (for the global
+/// gradient norm); every optimizer in `opts` is zeroed and stepped together.
+pub fn update(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, opts: &mut [&mut nn::Optimizer], params: &[Tensor], b: &PpoBatch, cfg: &PpoConfig) -> PpoStats {
+    let n = b.obs.size()[0];
+    let mb = (n / cfg.minibatches).max(1);
+    let mut stats = PpoStats::default();
+    let (mut count, mut kl_sum, mut clip_sum) = (0.0, 0.0, 0.0);
+    for epoch in 0..cfg.update_epochs {
+        let perm = Tensor::randperm(n, (Kind::Int64, b.obs.device()));
+        let mut epoch_kl = 0.0;
+        let mut epoch_batches = 0.0;
+        for start in (0..n).step_by(mb as usize) {
+            let idx = perm.narrow(0, start, mb.min(n - start));
+            let pick = |t: &Tensor| t.index_select(0, &idx);
+            let (obs, act, old_lp, mut adv, ret, old_v) = (pick(&b.obs), pick(&b.actions), pick(&b.log_probs), pick(&b.advantages), pick(&b.returns), pick(&b.values));
+            let (mean, log_std) = policy.dist(&obs);
+            let new_lp = log_prob(&act, &mean, &log_std);
+            let entropy = (log_std + 0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+            let log_ratio = &new_lp - old_lp;
+            let ratio = log_ratio.exp();
+            let (approx_kl, clip_frac) = tch::no_grad(|| {
+                let kl = ((&ratio - 1.0) - &log_ratio).mean(Kind::Float);
+                let cf = (&ratio - 1.0).abs().gt(cfg.clip_coef).to_kind(Kind::Float).mean(Kind::Float);
+                (f64::try_from(kl).unwrap_or(f64::NAN), f64::try_from(cf).unwrap_or(f64::NAN))
+            });
+            if cfg.norm_adv && adv.size()[0] > 1 {
+                adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
+            }
+            let pg1 = -&adv * &ratio;
+            let pg2 = -&adv * ratio.clamp(1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef);
+            let pg_loss = pg1.maximum(&pg2).mean(Kind::Float);
+            let new_v = value(&obs).view([-1]);
+            let v_loss = if cfg.clip_vloss {
+                let unclipped = (&new_v - &ret).square();
+                let clipped = (&old_v + (&new_v - &old_v).clamp(-cfg.clip_coef, cfg.clip_coef) - &ret).square();
+                unclipped.maximum(&clipped).mean(Kind::Float) * 0.5
+            } else {
+                (&new_v - &ret).square().mean(Kind::Float) * 0.5
+            };
+            let loss = &pg_loss - &entropy * cfg.ent_coef + &v_loss * cfg.vf_coef;
+            for o in opts.iter_mut() {
+                o.zero_grad();
+            }
+            loss.backward();
+            clip_grad_norm(params, cfg.max_grad_norm);
+            for o in opts.iter_mut() {
+                o.step();
+            }
+            stats.policy_loss = f64::try_from(&pg_loss).unwrap_or(f64::NAN);
+            stats.value_loss = f64::try_from(&v_loss).unwrap_or(f64::NAN);
+            stats.entropy = f64::try_from(&entropy).unwrap_or(f64::NAN);
+            kl_sum += approx_kl;
+            clip_sum += clip_frac;
+            count += 1.0;
+            epoch_kl += approx_kl;
+            epoch_batches += 1.0;
+        }
+        stats.epochs = epoch + 1;
+        if cfg.target_kl.is_some_and(|t| epoch_kl / epoch_batches > t) {
+            break;
+        }
+    }
+    stats.approx_kl = kl_sum / count;
+    stats.clip_frac = clip_sum / count;
+    stats
+}
+
+/// Running mean/variance (Welford/Chan batch update), as gymnasium's `RunningMeanStd`.
+#[derive(Clone, Debug)]
+pub struct RunningMeanStd {
+    pub mean: Vec<f64>,
+    pub var: Vec<f64>,
+    pub count: f64,
+}
+
+impl RunningMeanStd {
+    pub fn new(dim: usize) -> RunningMeanStd {
+        RunningMeanStd { mean: vec![0.0; dim], var: vec![1.0; dim], count: 1e-4 }
+    }
+
+    pub fn update(&mut self, x: &[f64]) {
+        let total = self.count + 1.0;
+        for i in 0..x.len() {
+            let delta = x[i] - self.mean[i];
+            let new_mean = self.mean[i] + delta / total;
+            let m2 = self.var[i] * self.count + delta * delta * self.count / total;
+            self.mean[i] = new_mean;
+            self.var[i] = m2 / total;
+        }
+        self.count = total;
+    }
+
+    pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
+        x.iter().enumerate().map(|(i, &v)| (((v as f64 - self.mean[i]) / (self.var[i] + 1e-8).sqrt()).clamp(-10.0, 10.0)) as f32).collect()
+    }
+}
+
+/// Deterministic PPO actor (mean action, clipped to the bounds) on normalised observations.
+struct PpoEvalActor<'a> {
+    policy: &'a GaussianMlpPolicy,
+    obs_rms: Option<&'a RunningMeanStd>,
+    bound: f64,
+    device: Device,
+}
+
+impl Actor for PpoEvalActor<'_> {
+    fn act(&mut self, obs: &[f32]) -> Vec<f32> {
+        let o = self.obs_rms.map(|r| r.normalize(obs)).unwrap_or_else(|| obs.to_vec());
+        let x = Tensor::from_slice(&o).to_device(self.device).unsqueeze(0);
+        let a = tch::no_grad(|| self.policy.dist(&x).0.clamp(-self.bound, self.bound));
+        Vec::<f32>::try_from(a.view([-1])).unwrap_or_default()
+    }
+}
+
+/// Online PPO through the bridge (one env, CleanRL defaults). Evaluates the deterministic policy
+/// every `eval_every` env steps and writes metrics as it goes.
+pub fn train_online(spec: &OnlineSpec, cfg: &PpoConfig, run: &RunDir) -> Result<OnlineReport> {
+    let OnlineSpec { task, param, total_steps, eval_every, eval_episodes, threshold, seed, device } = spec.clone();
+    let mut env = GymEnv::for_task(task, param)?;
+    let mut eval_env = GymEnv::for_task(task, param)?;
+    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    let vs = nn::VarStore::new(device);
+    let policy = GaussianMlpPolicy::new(vs.root(), o, a, &cfg.hidden);
+    let critic = value_net(vs.root() / "critic", o, &cfg.hidden);
+    let mut opt = nn::Adam { eps: 1e-5, ..Default::default() }.build(&vs, cfg.lr)?;
+    let params: Vec<Tensor> = vs.trainable_variables();
+    let mut metrics = run.metrics()?;
+    let mut obs_rms = RunningMeanStd::new(o as usize);
+    let mut ret_rms = RunningMeanStd::new(1);
+    let mut disc_return = 0.0;
+    let bound = task.action_bound();
+    let t_len = cfg.rollout_steps;
+    let iterations = (total_steps / t_len).max(1);
+    let bar = crate::run::progress(iterations as u64, "ppo");
+    let start = Instant::now();
+    let mut raw_obs = env.reset(Some(seed))?;
+    if cfg.normalize_obs {
+        obs_rms.update(&raw_obs.iter().map(|&x| x as f64).collect::<Vec<_>>());
+    }
+    let norm = |rms: &RunningMeanStd, x: &[f32]| if cfg.normalize_obs { rms.normalize(x) } else { x.to_vec() };
+    let (mut ep_ret, mut ep_len, mut episodes) = (0.0, 0, 0);
+    let mut report = OnlineReport::new();
+    let mut next_eval = eval_every;
+    let mut updates = 0usize;
+    for it in 0..iterations {
+        if cfg.anneal_lr {
+            opt.set_lr(cfg.lr * (1.0 - it as f64 / iterations as f64));
+        }
+        let (mut obs_b, mut act_b, mut lp_b, mut rew_b, mut term_b, mut done_b, mut next_obs_b) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+        for _ in 0..t_len {
+            let x = norm(&obs_rms, &raw_obs);
+            let xt = Tensor::from_slice(&x).to_device(device).unsqueeze(0);
+            let (action, lp) = tch::no_grad(|| {
+                let (mean, log_std) = policy.dist(&xt);
+                let act = &mean + log_std.exp() * mean.randn_like();
+                let lp = log_prob(&act, &mean, &log_std);
+                (act, lp)
+            });
+            let action_v: Vec<f32> = Vec::try_from(action.view([-1]))?;
+            // The env receives the clipped action; PPO learns on the unclipped sample (CleanRL's ClipAction).
+            let clipped: Vec<f32> = action_v.iter().map(|&v| v.clamp(-bound as f32, bound as f32)).collect();
+            let step = env.step(&clipped)?;
+            report.env_steps += 1;
+            ep_ret += step.reward;
+            ep_len += 1;
+            let mut r = step.reward;
+            if cfg.normalize_reward {
+                disc_return = disc_return * cfg.gamma + step.reward;
+                ret_rms.update(&[disc_return]);
+                r = (r / (ret_rms.var[0] + 1e-8).sqrt()).clamp(-10.0, 10.0);
+                if step.done() {
+                    disc_return = 0.0;
+                }
+            }
+            if cfg.normalize_obs {
+                obs_rms.update(&step.obs.iter().map(|&x| x as f64).collect::<Vec<_>>());
+            }
+            obs_b.push(xt);
+            act_b.push(action.view([-1]));
+            lp_b.push(lp.view([]));
+            rew_b.push(r as f32);
+            term_b.push(step.terminated as i32 as f32);
+            done_b.push(step.done() as i32 as f32);
+            next_obs_b.push(Tensor::from_slice(&norm(&obs_rms, &step.obs)).to_device(device));
+            if step.done() {
+                episodes += 1;
+                metrics.log(&record! {"env_step" => report.env_steps, "episode" => episodes, "episode_return" => ep_ret, "episode_length" => ep_len})?;
+                ep_ret = 0.0;
+                ep_len = 0;
+                raw_obs = env.reset(None)?;
+            } else {
+                raw_obs = step.obs;
+            }
+        }
+        let obs_t = Tensor::cat(&obs_b, 0);
+        let next_obs_t = Tensor::stack(&next_obs_b, 0);
+        let (values, next_values) = tch::no_grad(|| (critic.forward(&obs_t).view([t_len, 1]), critic.forward(&next_obs_t).view([t_len, 1])));
+        let col = |v: &[f32]| Tensor::from_slice(v).to_device(device).view([t_len, 1]);
+        let (adv, ret) = gae(&col(&rew_b), &values, &next_values, &col(&term_b), &col(&done_b), cfg.gamma, cfg.gae_lambda);
+        let batch = PpoBatch {
+            obs: obs_t,
+            actions: Tensor::stack(&act_b, 0),
+            log_probs: Tensor::stack(&lp_b, 0),
+            advantages: adv.view([-1]),
+            returns: ret.view([-1]),
+            values: values.view([-1]),
+        };
+        let value_fn = |x: &Tensor| critic.forward(x);
+        let stats = update(&policy, &value_fn, &mut [&mut opt], &params, &batch, cfg);
+        updates += stats.epochs * cfg.minibatches as usize;
+        bar.inc(1);
+        if report.env_steps >= next_eval || it + 1 == iterations {
+            next_eval += eval_every;
+            let mut actor = PpoEvalActor { policy: &policy, obs_rms: cfg.normalize_obs.then_some(&obs_rms), bound, device };
+            let res = evaluate(&mut eval_env, &mut actor, eval_episodes, seed + 10_000)?;
+            log_eval(&mut metrics, &mut report, &res, threshold, start, updates)?;
+            metrics.log(&record! {"env_step" => report.env_steps, "policy_loss" => stats.policy_loss, "value_loss" => stats.value_loss, "entropy" => stats.entropy, "approx_kl" => stats.approx_kl, "clip_frac" => stats.clip_frac})?;
+            bar.set_message(format!("eval {:.1}", res.mean));
+        }
+    }
+    bar.finish_and_clear();
+    report.wall_s = start.elapsed().as_secs_f64();
+    report.updates_per_s = updates as f64 / report.wall_s;
+    vs.save(run.path.join("checkpoints").join("ppo.safetensors"))?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(v: &[f32]) -> Tensor {
+        Tensor::from_slice(v).view([-1, 1])
+    }
+
+    /// Hand computation with γ = 0.9, λ = 0.5 over 4 steps: an episode truncated after step 1
+    /// (bootstrapped from V(s_2^final) = 5) and one terminated at step 3.
+    #[test]
+    fn gae_matches_hand_computation_with_truncation_and_termination() {
+        let (g, l) = (0.9f64, 0.5f64);
+        let r = [1.0, 2.0, 0.5, 3.0];
+        let v = [0.5, 1.0, 2.0, 1.5];
+        let nv = [1.0, 5.0, 1.5, 9.0]; // V(s_{t+1}); 5.0 is the truncated episode's final state
+        let term = [0.0, 0.0, 0.0, 1.0];
+        let done = [0.0, 1.0, 0.0, 1.0];
+        let delta: Vec<f64> = (0..4).map(|i| r[i] + g * nv[i] * (1.0 - term[i]) - v[i]).collect();
+        // delta = [1 + 0.9 - 0.5, 2 + 4.5 - 1, 0.5 + 1.35 - 2, 3 - 1.5] = [1.4, 5.5, -0.15, 1.5]
+        assert!((delta[1] - 5.5).abs() < 1e-12 && (delta[2] + 0.15).abs() < 1e-9);
+        let a3 = delta[3];
+        let a2 = delta[2] + g * l * a3;
+        let a1 = delta[1]; // done at 1: no recursion into the next episode
+        let a0 = delta[0] + g * l * a1;
+        let f = |x: [f64; 4]| t(&x.map(|v| v as f32));
+        let (adv, ret) = gae(&f(r), &f(v), &f(nv), &f(term), &f(done), g, l);
+        let adv: Vec<f32> = Vec::try_from(adv.view([-1])).unwrap();
+        let expect = [a0, a1, a2, a3];
+        for i in 0..4 {
+            assert!((adv[i] as f64 - expect[i]).abs() < 1e-5, "step {i}: {} vs {}", adv[i], expect[i]);
+        }
+        let ret: Vec<f32> = Vec::try_from(ret.view([-1])).unwrap();
+        assert!((ret[0] as f64 - (a0 + v[0])).abs() < 1e-5);
+    }
+
+    #[test]
+    fn grad_clipping_caps_the_global_norm() {
+        let a = Tensor::from_slice(&[3.0f32]).set_requires_grad(true);
+        let b = Tensor::from_slice(&[4.0f32]).set_requires_grad(true);
+        let loss = (&a * &a + &b * &b) * 0.5; // grads 3 and 4: norm 5
+        loss.backward();
+        let before = clip_grad_norm(&[a.shallow_clone(), b.shallow_clone()], 1.0);
+        assert!((before - 5.0).abs() < 1e-5);
+        let ga = f64::try_from(a.grad()).unwrap();
+        let gb = f64::try_from(b.grad()).unwrap();
+        assert!(((ga * ga + gb * gb).sqrt() - 1.0).abs() < 1e-4);
+    }
+
+    /// On a one-step problem with reward -(a - 0.7)², PPO moves the Gaussian mean to 0.7.
+    #[test]
+    fn ppo_update_improves_a_one_step_bandit() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let policy = GaussianMlpPolicy::new(vs.root(), 2, 1, &[16]);
+        let critic = value_net(vs.root() / "critic", 2, &[16]);
+        let mut opt = nn::Adam::default().build(&vs, 3e-3).unwrap();
+        let params = vs.trainable_variables();
+        let cfg = PpoConfig { minibatches: 4, ..Default::default() };
+        for _ in 0..40 {
+            let obs = Tensor::randn([256, 2], (Kind::Float, Device::Cpu));
+            let (act, lp) = tch::no_grad(|| {
+                let (m, s) = policy.dist(&obs);
+                let a = &m + s.exp() * m.randn_like();
+                let lp = log_prob(&a, &m, &s);
+                (a, lp)
+            });
+            let r = -(act.squeeze_dim(1) - 0.7).square();
+            let v = tch::no_grad(|| critic.forward(&obs).view([-1]));
+            let batch = PpoBatch { obs, actions: act, log_probs: lp, advantages: &r - &v, returns: r, values: v };
+            update(&policy, &|x: &Tensor| critic.forward(x), &mut [&mut opt], &params, &batch, &cfg);
+        }
+        let (m, _) = policy.dist(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)));
+        let m = f64::try_from(m).unwrap();
+        assert!((m - 0.7).abs() < 0.15, "mean {m}");
+    }
+}
