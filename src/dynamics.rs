@@ -6,6 +6,7 @@
 //! log-variance soft-clamped between learnable bounds.
 
 use crate::nn::EnsembleLinear;
+use crate::rl::ppo::GaussianPolicy;
 use anyhow::{bail, Context, Result};
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -192,7 +193,7 @@ impl GaussianEnsemble {
         });
     }
 
-    /// Supervised fit on (s, a, s', r): holdout split, per-member bootstrap order, early stopping on
+    /// Supervised fit on (s, a, s', r): holdout split, a bootstrap resample per member, early stopping on
     /// >1% holdout improvements, per-member best snapshots restored at the end, elites by holdout MSE.
     pub fn fit(&mut self, obs: &Tensor, act: &Tensor, next_obs: &Tensor, reward: Option<&Tensor>, cfg: &DynamicsConfig, rng: &mut StdRng) -> Result<FitReport> {
         let n = obs.size()[0];
@@ -219,13 +220,15 @@ impl GaussianEnsemble {
         let mut opt = nn::Adam::default().build(&self.vs, cfg.lr).context("building Adam")?;
         let n_train = n - holdout;
         let e = self.members;
-        let mut best = self.holdout_mse(&ho_obs, &ho_act, &ho_y);
+        let bootstrap = Tensor::randint(n_train, [e, n_train], (Kind::Int64, device));
+        let mut best = vec![1e10; e as usize];
         let mut snapshot = self.snapshot();
         let (mut since_update, mut epochs, mut train_loss) = (0, 0, Vec::new());
         let bar = crate::run::progress(cfg.max_epochs.max(1) as u64, "dynamics");
         loop {
-            // Each member sees the training set in its own random order.
-            let order = Tensor::stack(&(0..e).map(|_| Tensor::randperm(n_train, (Kind::Int64, device))).collect::<Vec<_>>(), 0);
+            // Each member trains on its own bootstrap resample, reshuffled every epoch.
+            let shuffle = Tensor::stack(&(0..e).map(|_| Tensor::randperm(n_train, (Kind::Int64, device))).collect::<Vec<_>>(), 0);
+            let order = bootstrap.gather(1, &shuffle, false);
             let (mut sum, mut batches) = (0.0, 0);
             for start in (0..n_train).step_by(cfg.batch_size as usize) {
                 let len = cfg.batch_size.min(n_train - start);
@@ -316,9 +319,23 @@ impl GaussianEnsemble {
     }
 }
 
+/// A candidate model as a PPO agent (paper Algorithm 2): observation [s, a], action Δs, Gaussian
+/// with the model's mean and std = exp(logvar / 2). Uses member 0 (a candidate has E = 1).
+impl GaussianPolicy for GaussianEnsemble {
+    fn dist(&self, obs: &Tensor) -> (Tensor, Tensor) {
+        let s = obs.narrow(-1, 0, self.obs_dim);
+        let a = obs.narrow(-1, self.obs_dim, self.act_dim);
+        let (mean, logvar) = self.forward(&s, &a);
+        let (mean, logvar) = (mean.select(0, 0), logvar.select(0, 0));
+        (mean.narrow(-1, 0, self.obs_dim), logvar.narrow(-1, 0, self.obs_dim) * 0.5)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rl::ppo::{self, PpoBatch, PpoConfig};
+    use tch::nn::Module;
     use rand::SeedableRng;
 
     fn small_cfg() -> DynamicsConfig {
@@ -379,6 +396,39 @@ mod tests {
         other.save(&q).unwrap();
         let err = format!("{:#}", m2.load(&q).unwrap_err());
         assert!(err.contains("other.safetensors"), "{err}");
+    }
+
+    /// PPO with the model as the agent: reward -(Δs - 0.5)² pulls the predicted mean towards 0.5.
+    #[test]
+    fn ppo_trains_a_candidate_model_as_its_policy() {
+        tch::manual_seed(3);
+        let cfg = DynamicsConfig { members: 1, elites: 1, hidden: vec![32, 32], weight_decay: vec![0.0, 0.0, 0.0], predict_reward: false, ..DynamicsConfig::default() };
+        let model = GaussianEnsemble::new(2, 1, &cfg, Device::Cpu).unwrap();
+        let vvs = nn::VarStore::new(Device::Cpu);
+        let value = ppo::value_net(vvs.root(), 3, &[32]);
+        let mut mopt = nn::Adam::default().build(&model.vs, 3e-3).unwrap();
+        let mut vopt = nn::Adam::default().build(&vvs, 3e-3).unwrap();
+        let mut params = model.vs.trainable_variables();
+        params.extend(vvs.trainable_variables());
+        let pcfg = PpoConfig { minibatches: 4, ..Default::default() };
+        let opts = (Kind::Float, Device::Cpu);
+        let obs = Tensor::randn([256, 3], opts);
+        let before = f64::try_from(model.dist(&obs).0.mean(Kind::Float)).unwrap();
+        for _ in 0..40 {
+            let obs = Tensor::randn([256, 3], opts);
+            let (act, lp) = tch::no_grad(|| {
+                let (m, ls) = model.dist(&obs);
+                let a = &m + ls.exp() * m.randn_like();
+                let lp = ppo::log_prob(&a, &m, &ls);
+                (a, lp)
+            });
+            let r = -(&act - 0.5).square().sum_dim_intlist(-1, false, Kind::Float);
+            let v = tch::no_grad(|| value.forward(&obs).view([-1]));
+            let batch = PpoBatch { obs, actions: act, log_probs: lp, advantages: &r - &v, returns: r, values: v };
+            ppo::update(&model, &|x: &Tensor| value.forward(x), &mut [&mut mopt, &mut vopt], &params, &batch, &pcfg);
+        }
+        let after = f64::try_from(model.dist(&obs).0.mean(Kind::Float)).unwrap();
+        assert!((after - 0.5).abs() < 0.15 && (before - 0.5).abs() > 0.3, "mean Δs {before} -> {after}");
     }
 
     #[test]

@@ -7,6 +7,7 @@
 //! what it was trained on.
 
 use serde::{Deserialize, Serialize};
+use crate::nn::{linear, LinearInit};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -73,11 +74,11 @@ impl Block {
         let ln = |n: &str| nn::layer_norm(&p / n, vec![d], Default::default());
         Block {
             ln1: ln("ln1"),
-            qkv: nn::linear(&p / "attn" / "qkv", d, 3 * d, Default::default()),
-            proj: nn::linear(&p / "attn" / "proj", d, d, Default::default()),
+            qkv: linear(&p / "attn" / "qkv", d, 3 * d, LinearInit::Default),
+            proj: linear(&p / "attn" / "proj", d, d, LinearInit::Default),
             ln2: ln("ln2"),
-            fc1: nn::linear(&p / "mlp" / "fc1", d, 4 * d, Default::default()),
-            fc2: nn::linear(&p / "mlp" / "fc2", 4 * d, d, Default::default()),
+            fc1: linear(&p / "mlp" / "fc1", d, 4 * d, LinearInit::Default),
+            fc2: linear(&p / "mlp" / "fc2", 4 * d, d, LinearInit::Default),
             heads,
         }
     }
@@ -111,12 +112,12 @@ impl TransformerEncoder {
     pub fn new(p: nn::Path, feature_dim: i64, cfg: &EncoderConfig) -> TransformerEncoder {
         let d = cfg.d_model;
         TransformerEncoder {
-            embed: nn::linear(&p / "embed", feature_dim, d, Default::default()),
+            embed: linear(&p / "embed", feature_dim, d, LinearInit::Default),
             pos_emb: p.var("pos_emb", &[cfg.context_len + 1, d], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
             readout: p.var("readout", &[1, 1, d], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
             blocks: (0..cfg.layers).map(|i| Block::new(&p / "blocks" / i, d, cfg.heads)).collect(),
             ln_f: nn::layer_norm(&p / "ln_f", vec![d], Default::default()),
-            head: nn::linear(&p / "head", d, cfg.z_dim, Default::default()),
+            head: linear(&p / "head", d, cfg.z_dim, LinearInit::Default),
         }
     }
 
@@ -163,7 +164,7 @@ impl GruEncoder {
             w_hh: g.var("weight_hh_l0", &[3 * h, h], init),
             b_ih: g.var("bias_ih_l0", &[3 * h], init),
             b_hh: g.var("bias_hh_l0", &[3 * h], init),
-            head: nn::linear(&p / "head", h, cfg.z_dim, Default::default()),
+            head: linear(&p / "head", h, cfg.z_dim, LinearInit::Default),
             hidden: h,
         }
     }

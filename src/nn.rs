@@ -3,6 +3,7 @@
 //! mirrored `torch.nn.Module`.
 
 use serde::{Deserialize, Serialize};
+use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use tch::nn::{self, Init, Module};
 use tch::{Kind, Tensor};
 
@@ -36,7 +37,12 @@ pub enum LinearInit {
 
 pub fn linear(p: nn::Path, input: i64, output: i64, init: LinearInit) -> nn::Linear {
     let config = match init {
-        LinearInit::Default => nn::LinearConfig::default(),
+        // tch's own default is Kaiming-uniform with the ReLU gain (bound sqrt(6 / fan_in)); PyTorch's
+        // nn.Linear uses bound 1 / sqrt(fan_in), i.e. gain 1/sqrt(3). The bias default already matches.
+        LinearInit::Default => nn::LinearConfig {
+            ws_init: Init::Kaiming { dist: NormalOrUniform::Uniform, fan: FanInOut::FanIn, non_linearity: NonLinearity::ExplicitGain(1.0 / 3f64.sqrt()) },
+            ..Default::default()
+        },
         LinearInit::Orthogonal { gain } => {
             nn::LinearConfig { ws_init: Init::Orthogonal { gain }, bs_init: Some(Init::Const(0.0)), bias: true }
         }
@@ -196,22 +202,13 @@ pub struct EnsembleLinear {
 }
 
 impl EnsembleLinear {
-    /// Truncated-normal weights with std 1/(2 sqrt(in)) as in OfflineRL-Kit, zero bias.
+    /// Weights as OfflineRL-Kit's `trunc_normal_(std=1/(2 sqrt(in)))`, whose default cut-offs are
+    /// the absolute values ±2 (far outside ±σ here), zero bias.
     pub fn new(p: nn::Path, members: i64, input: i64, output: i64) -> EnsembleLinear {
         let std = 1.0 / (2.0 * (input as f64).sqrt());
-        let weight = p.var("weight", &[members, input, output], Init::Const(0.0));
+        let weight = p.var("weight", &[members, input, output], Init::Randn { mean: 0.0, stdev: std });
         tch::no_grad(|| {
-            // Truncated at 2 std: resample the tails until none is left.
-            let shape = [members, input, output];
-            let mut w = Tensor::randn(shape, (Kind::Float, p.device())) * std;
-            for _ in 0..20 {
-                let tails = w.abs().gt(2.0 * std);
-                if !bool::try_from(tails.any()).unwrap_or(false) {
-                    break;
-                }
-                w = w.where_self(&tails.logical_not(), &(Tensor::randn(shape, (Kind::Float, p.device())) * std));
-            }
-            let _ = weight.shallow_clone().copy_(&w.clamp(-2.0 * std, 2.0 * std));
+            let _ = weight.shallow_clone().clamp_(-2.0, 2.0);
         });
         let bias = p.var("bias", &[members, 1, output], Init::Const(0.0));
         EnsembleLinear { weight, bias }

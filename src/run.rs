@@ -1,8 +1,8 @@
 //! Run directories, metrics files, progress bars, seeding and device/thread set-up.
 //!
 //! Layout: `<runs_dir>/<task>/<algo>/<UTC time>_s<seed>/` holding `config.toml` (the resolved
-//! config), `run.json` (seed, version, command line, start time), `metrics.jsonl` and
-//! `metrics.csv` (appended and flushed as training goes), `checkpoints/`, `export/`, `plots/`.
+//! config), `run.json` (seed, version, command line, start time), `metrics.jsonl` plus one CSV
+//! per metrics stream (appended and flushed as training goes), `checkpoints/`, `export/`, `plots/`.
 
 use crate::config::Config;
 use anyhow::{anyhow, bail, Context, Result};
@@ -129,41 +129,50 @@ pub fn write_json(path: &Path, value: &Value) -> Result<()> {
     std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
-/// Appends metric records to `metrics.jsonl` and `metrics.csv`, flushing each record so the files
-/// are readable while the run is alive. The CSV's columns are those of the first record; keys that
-/// appear later are kept in the JSONL only.
+/// Appends metric records, flushing each one so the files are readable while the run is alive:
+/// every record goes to `metrics.jsonl` with its stream name (`"stream": "eval"`), and to the
+/// stream's own CSV (`eval.csv`, `train.csv`, `episodes.csv`, ...) whose columns are those of the
+/// stream's first record (later extra keys stay in the JSONL only).
 pub struct MetricsWriter {
+    dir: PathBuf,
     jsonl: BufWriter<File>,
-    csv: BufWriter<File>,
-    columns: Option<Vec<String>>,
+    csv: std::collections::HashMap<String, (BufWriter<File>, Vec<String>)>,
+}
+
+fn append(path: &Path) -> Result<BufWriter<File>> {
+    let f = OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("opening {}", path.display()))?;
+    Ok(BufWriter::new(f))
 }
 
 impl MetricsWriter {
     pub fn create(dir: &Path) -> Result<MetricsWriter> {
-        let open = |name: &str| -> Result<BufWriter<File>> {
-            let p = dir.join(name);
-            let f = OpenOptions::new().create(true).append(true).open(&p).with_context(|| format!("opening {}", p.display()))?;
-            Ok(BufWriter::new(f))
-        };
-        let csv_path = dir.join("metrics.csv");
-        // Resuming appends to an existing CSV: recover its header instead of writing another.
-        let columns = std::fs::read_to_string(&csv_path)
-            .ok()
-            .and_then(|t| t.lines().next().map(|h| h.split(',').map(str::to_string).collect()));
-        Ok(MetricsWriter { jsonl: open("metrics.jsonl")?, csv: open("metrics.csv")?, columns })
+        Ok(MetricsWriter { dir: dir.to_path_buf(), jsonl: append(&dir.join("metrics.jsonl"))?, csv: Default::default() })
     }
 
-    /// Writes one record (string, number or bool values).
-    pub fn log(&mut self, record: &Map<String, Value>) -> Result<()> {
-        serde_json::to_writer(&mut self.jsonl, record)?;
+    /// Writes one record (string, number, bool or null values) to `stream`.
+    pub fn log(&mut self, stream: &str, record: &Map<String, Value>) -> Result<()> {
+        let mut line = Map::new();
+        line.insert("stream".into(), Value::String(stream.into()));
+        line.extend(record.clone());
+        serde_json::to_writer(&mut self.jsonl, &line)?;
         self.jsonl.write_all(b"\n")?;
         self.jsonl.flush()?;
-        if self.columns.is_none() {
-            let cols: Vec<String> = record.keys().cloned().collect();
-            writeln!(self.csv, "{}", cols.join(","))?;
-            self.columns = Some(cols);
+        if !self.csv.contains_key(stream) {
+            let path = self.dir.join(format!("{stream}.csv"));
+            // Resuming appends to an existing CSV: recover its header instead of writing another.
+            let existing = std::fs::read_to_string(&path).ok().and_then(|t| t.lines().next().map(|h| h.split(',').map(str::to_string).collect::<Vec<_>>()));
+            let mut w = append(&path)?;
+            let cols = match existing {
+                Some(c) => c,
+                None => {
+                    let c: Vec<String> = record.keys().cloned().collect();
+                    writeln!(w, "{}", c.join(","))?;
+                    c
+                }
+            };
+            self.csv.insert(stream.to_string(), (w, cols));
         }
-        let cols = self.columns.as_ref().ok_or_else(|| anyhow!("no CSV columns"))?;
+        let (w, cols) = self.csv.get_mut(stream).ok_or_else(|| anyhow!("no CSV for stream {stream}"))?;
         let row: Vec<String> = cols
             .iter()
             .map(|c| match record.get(c) {
@@ -172,8 +181,8 @@ impl MetricsWriter {
                 Some(v) => v.to_string(),
             })
             .collect();
-        writeln!(self.csv, "{}", row.join(","))?;
-        self.csv.flush()?;
+        writeln!(w, "{}", row.join(","))?;
+        w.flush()?;
         Ok(())
     }
 }
@@ -209,18 +218,23 @@ mod tests {
         assert_ne!(rd.path, rd2.path);
 
         let mut m = rd.metrics().unwrap();
-        m.log(&record! {"step" => 1, "loss" => 0.5}).unwrap();
+        m.log("train", &record! {"step" => 1, "loss" => 0.5}).unwrap();
         // Readable before the writer is dropped: each record is flushed.
         let jsonl = std::fs::read_to_string(rd.path.join("metrics.jsonl")).unwrap();
         assert_eq!(jsonl.lines().count(), 1);
-        m.log(&record! {"step" => 2, "loss" => 0.25, "extra" => "x"}).unwrap();
+        m.log("train", &record! {"step" => 2, "loss" => 0.25, "extra" => "x"}).unwrap();
+        m.log("eval", &record! {"step" => 2, "return" => 7.5}).unwrap();
         drop(m);
+        // Reopened (resume): appends under the existing header.
         let mut m = rd.metrics().unwrap();
-        m.log(&record! {"step" => 3, "loss" => 0.125}).unwrap();
-        let csv = std::fs::read_to_string(rd.path.join("metrics.csv")).unwrap();
+        m.log("train", &record! {"step" => 3, "loss" => 0.125}).unwrap();
+        let csv = std::fs::read_to_string(rd.path.join("train.csv")).unwrap();
         assert_eq!(csv, "step,loss\n1,0.5\n2,0.25\n3,0.125\n");
+        assert_eq!(std::fs::read_to_string(rd.path.join("eval.csv")).unwrap(), "step,return\n2,7.5\n");
         let jsonl = std::fs::read_to_string(rd.path.join("metrics.jsonl")).unwrap();
+        assert_eq!(jsonl.lines().count(), 4);
         assert!(jsonl.lines().nth(1).unwrap().contains("\"extra\":\"x\""));
+        assert!(jsonl.lines().nth(2).unwrap().starts_with("{\"stream\":\"eval\""));
     }
 
     #[test]

@@ -72,6 +72,13 @@ impl ReplayBuffer {
     /// closes the episode after the last one (terminated or truncated).
     pub fn push(&mut self, obs: &Tensor, act: &Tensor, rew: &Tensor, next_obs: &Tensor, terminated: &Tensor, episode_end: bool) {
         let n = obs.size()[0];
+        if n > self.capacity {
+            // Only the last `capacity` transitions can be kept; the skipped ones still count.
+            let skip = n - self.capacity;
+            self.total += skip;
+            let tail = |t: &Tensor| t.narrow(0, skip, self.capacity);
+            return self.push(&tail(obs), &tail(act), &tail(&rew.reshape([n])), &tail(next_obs), &tail(&terminated.reshape([n])), episode_end);
+        }
         let globals = Tensor::arange_start(self.total, self.total + n, (Kind::Int64, self.device));
         let slots = globals.remainder(self.capacity);
         let starts = Tensor::full([n], self.current_start, (Kind::Int64, self.device));

@@ -63,6 +63,6 @@ pub fn log_eval(metrics: &mut MetricsWriter, report: &mut OnlineReport, res: &Ev
         report.steps_to_threshold = Some(report.env_steps);
     }
     let wall = start.elapsed().as_secs_f64();
-    metrics.log(&record! {"env_step" => report.env_steps, "eval_return_mean" => res.mean, "eval_return_std" => res.std, "wall_s" => wall, "updates" => updates})
+    metrics.log("eval", &record! {"env_step" => report.env_steps, "eval_return_mean" => res.mean, "eval_return_std" => res.std, "wall_s" => wall, "updates" => updates})
 }
 

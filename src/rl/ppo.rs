@@ -181,8 +181,7 @@ pub fn update(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, op
     let (mut count, mut kl_sum, mut clip_sum) = (0.0, 0.0, 0.0);
     for epoch in 0..cfg.update_epochs {
         let perm = Tensor::randperm(n, (Kind::Int64, b.obs.device()));
-        let mut epoch_kl = 0.0;
-        let mut epoch_batches = 0.0;
+        let mut last_kl = 0.0;
         for start in (0..n).step_by(mb as usize) {
             let idx = perm.narrow(0, start, mb.min(n - start));
             let pick = |t: &Tensor| t.index_select(0, &idx);
@@ -226,11 +225,11 @@ pub fn update(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, op
             kl_sum += approx_kl;
             clip_sum += clip_frac;
             count += 1.0;
-            epoch_kl += approx_kl;
-            epoch_batches += 1.0;
+            last_kl = approx_kl;
         }
         stats.epochs = epoch + 1;
-        if cfg.target_kl.is_some_and(|t| epoch_kl / epoch_batches > t) {
+        // CleanRL checks the last minibatch's KL at the end of each epoch.
+        if cfg.target_kl.is_some_and(|t| last_kl > t) {
             break;
         }
     }
@@ -358,10 +357,13 @@ pub fn train_online(spec: &OnlineSpec, cfg: &PpoConfig, run: &RunDir) -> Result<
             next_obs_b.push(Tensor::from_slice(&norm(&obs_rms, &step.obs)).to_device(device));
             if step.done() {
                 episodes += 1;
-                metrics.log(&record! {"env_step" => report.env_steps, "episode" => episodes, "episode_return" => ep_ret, "episode_length" => ep_len})?;
+                metrics.log("episodes", &record! {"env_step" => report.env_steps, "episode" => episodes, "episode_return" => ep_ret, "episode_length" => ep_len})?;
                 ep_ret = 0.0;
                 ep_len = 0;
                 raw_obs = env.reset(None)?;
+                if cfg.normalize_obs {
+                    obs_rms.update(&raw_obs.iter().map(|&x| x as f64).collect::<Vec<_>>());
+                }
             } else {
                 raw_obs = step.obs;
             }
@@ -388,7 +390,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &PpoConfig, run: &RunDir) -> Result<
             let mut actor = PpoEvalActor { policy: &policy, obs_rms: cfg.normalize_obs.then_some(&obs_rms), bound, device };
             let res = evaluate(&mut eval_env, &mut actor, eval_episodes, seed + 10_000)?;
             log_eval(&mut metrics, &mut report, &res, threshold, start, updates)?;
-            metrics.log(&record! {"env_step" => report.env_steps, "policy_loss" => stats.policy_loss, "value_loss" => stats.value_loss, "entropy" => stats.entropy, "approx_kl" => stats.approx_kl, "clip_frac" => stats.clip_frac})?;
+            metrics.log("train", &record! {"env_step" => report.env_steps, "policy_loss" => stats.policy_loss, "value_loss" => stats.value_loss, "entropy" => stats.entropy, "approx_kl" => stats.approx_kl, "clip_frac" => stats.clip_frac})?;
             bar.set_message(format!("eval {:.1}", res.mean));
         }
     }

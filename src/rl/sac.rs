@@ -41,7 +41,7 @@ pub struct SacConfig {
     /// Environment steps with uniform random actions before learning starts.
     pub learning_starts: i64,
     pub buffer_size: i64,
-    /// Tune α towards the target entropy -|A|; otherwise α stays at `alpha`.
+    /// Tune α (from 1) towards the target entropy -|A|; otherwise α stays at `alpha`.
     pub autotune: bool,
     pub alpha: f64,
 }
@@ -110,7 +110,8 @@ impl Sac {
         let enc = encoder.map(|e| ContextEncoder::new(critic_vs.root() / "encoder", feature_dim, e));
         let target_enc = encoder.map(|e| ContextEncoder::new(target_vs.root() / "encoder", feature_dim, e));
         target_vs.copy(&critic_vs)?;
-        let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(cfg.alpha.ln()));
+        // CleanRL starts a tuned temperature at α = 1 (log α = 0); a fixed one is `alpha`.
+        let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(if cfg.autotune { 0.0 } else { cfg.alpha.ln() }));
         Ok(Sac {
             actor_opt: nn::Adam::default().build(&actor_vs, cfg.policy_lr)?,
             critic_opt: nn::Adam::default().build(&critic_vs, cfg.q_lr)?,
@@ -283,7 +284,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir) -> Result<
         ep_len += 1;
         if st.done() {
             episodes += 1;
-            metrics.log(&record! {"env_step" => step, "episode" => episodes, "episode_return" => ep_ret, "episode_length" => ep_len})?;
+            metrics.log("episodes", &record! {"env_step" => step, "episode" => episodes, "episode_return" => ep_ret, "episode_length" => ep_len})?;
             bar.set_message(format!("episode return {ep_ret:.1}"));
             (ep_ret, ep_len) = (0.0, 0);
             obs = env.reset(None)?;
@@ -298,7 +299,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir) -> Result<
         if step % spec.eval_every == 0 || step == spec.total_steps {
             let res = evaluate(&mut eval_env, &mut SacEvalActor { sac: &sac, device: spec.device }, spec.eval_episodes, spec.seed + 10_000)?;
             log_eval(&mut metrics, &mut report, &res, spec.threshold, start, sac.updates as usize)?;
-            metrics.log(&record! {"env_step" => step, "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "actor_loss" => last.actor_loss, "alpha" => last.alpha, "entropy" => last.entropy})?;
+            metrics.log("train", &record! {"env_step" => step, "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "actor_loss" => last.actor_loss, "alpha" => last.alpha, "entropy" => last.entropy})?;
         }
         bar.inc(1);
     }
@@ -353,6 +354,40 @@ mod tests {
             let a2 = other.act(&b.obs, win, true);
             assert!(bool::try_from(a1.allclose(&a2, 0.0, 0.0, false)).unwrap());
             assert!(bool::try_from(a1.abs().le(2.0).all()).unwrap());
+        }
+    }
+
+    /// A hidden sign c per episode that only the history reveals (each transition has s' - s =
+    /// 0.1 c) and reward c·a with γ = 0: without context every action has expected reward 0; a
+    /// context policy must read c from the window and act with its sign from the second step on.
+    #[test]
+    fn context_sac_identifies_a_hidden_parameter_from_history() {
+        for kind in [EncoderKind::Transformer, EncoderKind::Gru] {
+            tch::manual_seed(4);
+            let opts = (Kind::Float, Device::Cpu);
+            let (episodes, t) = (300i64, 6i64);
+            let mut b = ReplayBuffer::new(episodes * t, 1, 1, Device::Cpu);
+            let mut signs = Vec::new();
+            for e in 0..episodes {
+                let c = if e % 2 == 0 { 1.0 } else { -1.0 };
+                signs.push(c);
+                let o = Tensor::randn([t, 1], opts);
+                let a = Tensor::rand([t, 1], opts) * 2.0 - 1.0;
+                b.push(&o, &a, &(a.squeeze_dim(1) * c), &(&o + 0.1 * c), &Tensor::zeros([t], opts), true);
+            }
+            let cfg = SacConfig { hidden: vec![32, 32], batch_size: 64, gamma: 0.0, q_lr: 3e-3, policy_lr: 3e-3, ..Default::default() };
+            let enc = EncoderConfig { kind, context_len: 4, d_model: 32, heads: 2, gru_hidden: 32, z_dim: 8, ..Default::default() };
+            let mut sac = Sac::new(1, 1, 1.0, &cfg, Some(&enc), Device::Cpu).unwrap();
+            for _ in 0..600 {
+                sac.update(&b);
+            }
+            // Every transition after the first of its episode, of 40 episodes.
+            let idx: Vec<i64> = (0..40).flat_map(|e| (1..t).map(move |k| e * t + k)).collect();
+            let batch = b.gather(&Tensor::from_slice(&idx), sac.context_len);
+            let c = batch.context.as_ref().unwrap();
+            let act: Vec<f32> = Vec::try_from(sac.act(&batch.obs, Some((&c.window, &c.valid)), true).view([-1])).unwrap();
+            let reward: f64 = idx.iter().zip(&act).map(|(&i, &a)| signs[(i / t) as usize] * a as f64).sum::<f64>() / idx.len() as f64;
+            assert!(reward > 0.6, "{kind:?}: mean reward {reward} of the context policy (0 without context)");
         }
     }
 
