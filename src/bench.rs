@@ -50,14 +50,33 @@ fn report(dir: &RunDir, name: &str, json: serde_json::Value, header: &str, row: 
     Ok(())
 }
 
-/// SAC update (batch 256, 256x256, HalfCheetah dims) against eager PyTorch (`scripts/bench/sac_update.py`).
-pub fn sac(threads: usize, updates: usize, repeats: usize, device: tch::Device, dir: &RunDir) -> Result<()> {
+/// Median updates/s of redm's SAC update and of the eager-PyTorch reference
+/// (`scripts/bench/sac_update.py`), batch 256, 256x256 MLPs, HalfCheetah dims, same thread count.
+pub struct SacUpdateRates {
+    pub threads: usize,
+    pub redm: Vec<f64>,
+    pub pytorch: Vec<f64>,
+}
+
+impl SacUpdateRates {
+    pub fn ratio(&self) -> f64 {
+        median(&self.redm) / median(&self.pytorch)
+    }
+
+    pub fn markdown_row(&self) -> String {
+        format!("| SAC update, batch 256, 256x256, obs 17 / act 6 | {} | {:.1} | {:.1} | {:.2} |", self.threads, median(&self.redm), median(&self.pytorch), self.ratio())
+    }
+
+    pub const MARKDOWN_HEADER: &'static str = "| kernel | threads | redm (updates/s) | eager PyTorch (updates/s) | ratio |";
+}
+
+pub fn measure_sac_update(updates: usize, repeats: usize, device: tch::Device) -> Result<SacUpdateRates> {
     use crate::rl::buffer::ReplayBuffer;
     use crate::rl::sac::{Sac, SacConfig};
     use tch::{Kind, Tensor};
+    let threads = tch::get_num_threads() as usize;
     let (o, a, n) = (17i64, 6i64, 10_000i64);
-    let cfg = SacConfig::default();
-    let mut agent = Sac::new(o, a, 1.0, &cfg, None, device)?;
+    let mut agent = Sac::new(o, a, 1.0, &SacConfig::default(), None, device)?;
     let mut buf = ReplayBuffer::new(n, o, a, device);
     let opts = (Kind::Float, device);
     buf.push(&Tensor::randn([n, o], opts), &(Tensor::rand([n, a], opts) * 2.0 - 1.0), &Tensor::randn([n], opts), &Tensor::randn([n, o], opts), &Tensor::zeros([n], opts), true);
@@ -73,11 +92,15 @@ pub fn sac(threads: usize, updates: usize, repeats: usize, device: tch::Device, 
         rates.push(updates as f64 / t0.elapsed().as_secs_f64());
     }
     let py = run_reference("sac_update.py", &["--updates".into(), updates.to_string(), "--repeats".into(), repeats.to_string(), "--threads".into(), threads.to_string()])?;
-    let py_rates: Vec<f64> = serde_json::from_value(py["updates_per_s"].clone())?;
-    let (r, p) = (median(&rates), median(&py_rates));
-    let json = serde_json::json!({"benchmark": "sac_update", "threads": threads, "batch": 256, "hidden": [256, 256], "obs": o, "act": a,
-        "redm_updates_per_s": rates, "pytorch_updates_per_s": py_rates, "redm_median": r, "pytorch_median": p, "ratio": r / p});
-    report(dir, "sac", json, "| kernel | threads | redm (updates/s) | eager PyTorch (updates/s) | ratio |", &format!("| SAC update, batch 256, 256x256, obs 17 / act 6 | {threads} | {r:.1} | {p:.1} | {:.2} |", r / p))
+    Ok(SacUpdateRates { threads, redm: rates, pytorch: serde_json::from_value(py["updates_per_s"].clone())? })
+}
+
+/// `redm bench sac`.
+pub fn sac(updates: usize, repeats: usize, device: tch::Device, dir: &RunDir) -> Result<()> {
+    let r = measure_sac_update(updates, repeats, device)?;
+    let json = serde_json::json!({"benchmark": "sac_update", "threads": r.threads, "batch": 256, "hidden": [256, 256], "obs": 17, "act": 6,
+        "redm_updates_per_s": r.redm, "pytorch_updates_per_s": r.pytorch, "redm_median": median(&r.redm), "pytorch_median": median(&r.pytorch), "ratio": r.ratio()});
+    report(dir, "sac", json, SacUpdateRates::MARKDOWN_HEADER, &r.markdown_row())
 }
 
 /// Bridge env steps/s against a plain Python loop (`scripts/bench/bridge.py`) on the same env.

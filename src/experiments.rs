@@ -135,6 +135,11 @@ fn online(name: &str, config: &Config, args: &ExperimentArgs, device: Device) ->
         );
     }
     md += &format!("\nMean over seeds of the final evaluation: {m:.1} ± {s:.1}.\n");
+    if name == "sac-online" && !args.quick {
+        // The same SAC update in eager PyTorch, timed in this run (same sizes and threads).
+        let rates = crate::bench::measure_sac_update(300, 3, device)?;
+        md += &format!("\nSAC update speed measured in this run against eager PyTorch (`scripts/bench/sac_update.py`):\n\n{}\n|---|---|---|---|---|\n{}\n", crate::bench::SacUpdateRates::MARKDOWN_HEADER, rates.markdown_row());
+    }
     write_json(&exp.path.join("summary.json"), &json!({"experiment": name, "task": task.name(), "env_steps": total, "seeds": args.seeds, "runs": rows.iter().map(|(s, r)| json!({"seed": s, "report": r})).collect::<Vec<_>>()}))?;
     std::fs::write(exp.path.join("summary.md"), &md)?;
     plot(&json!({"title": format!("{name}: {}", task.gym_id()), "xlabel": "env steps", "ylabel": "eval return", "series": series}), &exp.path.join("plots").join("learning_curve.png"))?;

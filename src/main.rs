@@ -252,7 +252,7 @@ fn real_main(cli: Cli) -> Result<()> {
         Command::Bench { which: Bench::Sac { updates, repeats } } => {
             run::seed_everything(config.run.seed);
             let dir = RunDir::create(&config, "bench-sac")?;
-            redm::bench::sac(tch::get_num_threads() as usize, updates, repeats, device, &dir)
+            redm::bench::sac(updates, repeats, device, &dir)
         }
         Command::Bench { which: Bench::Bridge { steps, repeats, .. } } => {
             let task = config.run.task;
