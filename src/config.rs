@@ -5,6 +5,7 @@
 
 use crate::dynamics::DynamicsConfig;
 use crate::encoder::EncoderConfig;
+use crate::rehearsal::RedmConfig;
 use crate::rl::ppo::PpoConfig;
 use crate::rl::sac::SacConfig;
 use crate::tasks::Task;
@@ -22,6 +23,7 @@ pub struct Config {
     pub ppo: PpoConfig,
     pub dynamics: DynamicsConfig,
     pub encoder: EncoderConfig,
+    pub redm: RedmConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -79,6 +81,7 @@ impl Default for Config {
             ppo: PpoConfig::default(),
             dynamics: DynamicsConfig::default(),
             encoder: EncoderConfig::default(),
+            redm: RedmConfig::default(),
         }
     }
 }
@@ -109,16 +112,30 @@ impl Override {
 impl Config {
     /// Loads `file` (if any), applies `overrides` in order and validates. Nothing is written.
     pub fn load(file: Option<&Path>, overrides: &[Override]) -> Result<Config> {
-        let mut table = match file {
-            None => toml::Table::new(),
+        match file {
+            None => Config::from_toml("", "embedded default", overrides),
             Some(path) => {
-                let text = std::fs::read_to_string(path)
-                    .with_context(|| format!("cannot read config file {}", path.display()))?;
-                text.parse::<toml::Table>()
-                    .map_err(|e| anyhow!("config file {}: invalid TOML: {e}", path.display()))?
+                let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config file {}", path.display()))?;
+                Config::from_toml(&text, &format!("config file {}", path.display()), overrides)
             }
+        }
+    }
+
+    /// The config shipped in `configs/` for a zero-data task (embedded in the binary).
+    pub fn shipped(task: Task, overrides: &[Override]) -> Result<Config> {
+        let (name, text) = match task {
+            Task::InvertedPendulum => ("configs/inverted_pendulum.toml", include_str!("../configs/inverted_pendulum.toml")),
+            Task::MountainCar => ("configs/mountain_car.toml", include_str!("../configs/mountain_car.toml")),
+            Task::Acrobot => ("configs/acrobot.toml", include_str!("../configs/acrobot.toml")),
+            other => bail!("no shipped zero-data config for {other}"),
         };
-        let source = file.map(|p| format!("config file {}", p.display())).unwrap_or_else(|| "embedded default".into());
+        Config::from_toml(text, &format!("config file {name}"), overrides)
+    }
+
+    /// Parses TOML `text` (from `source`, for messages), applies `overrides` and validates.
+    pub fn from_toml(text: &str, source: &str, overrides: &[Override]) -> Result<Config> {
+        let mut table = text.parse::<toml::Table>().map_err(|e| anyhow!("{source}: invalid TOML: {e}"))?;
+        let source = source.to_string();
         let mut set_keys = Vec::new();
         for ov in overrides {
             let key = apply_override(&mut table, ov)?;
@@ -143,6 +160,7 @@ impl Config {
         if self.eval.episodes == 0 {
             bail!("key `eval.episodes`: expected at least 1 episode, got 0");
         }
+        self.redm.validate(self.run.task)?;
         if let Some(p) = self.run.param {
             if !p.is_finite() || p <= 0.0 {
                 bail!("key `run.param`: expected a positive finite value, got {p}");
@@ -199,6 +217,14 @@ mod tests {
     fn shipped_default_config_is_the_embedded_default() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/default.toml");
         assert_eq!(Config::load(Some(&path), &[]).unwrap(), Config::default());
+    }
+
+    #[test]
+    fn shipped_task_configs_parse() {
+        for t in [Task::InvertedPendulum, Task::MountainCar, Task::Acrobot] {
+            assert_eq!(Config::shipped(t, &[]).unwrap().run.task, t);
+        }
+        assert!(Config::shipped(Task::Hopper, &[]).is_err());
     }
 
     #[test]

@@ -65,6 +65,8 @@ pub struct GaussianEnsemble {
     min_logvar: Tensor,
     scaler_mu: Tensor,
     scaler_std: Tensor,
+    /// Outputs are predicted in units of this scale (1 unless set, e.g. from the task's bounds).
+    target_scale: Tensor,
     elite_mask: Tensor,
     pub obs_dim: i64,
     pub act_dim: i64,
@@ -115,6 +117,7 @@ impl GaussianEnsemble {
         let min_logvar = root.var("min_logvar", &[1, out], nn::Init::Const(-10.0));
         let scaler_mu = (&root / "scaler").zeros_no_train("mu", &[obs_dim + act_dim]);
         let scaler_std = (&root / "scaler").ones_no_train("std", &[obs_dim + act_dim]);
+        let target_scale = root.ones_no_train("target_scale", &[out]);
         let elite_mask = root.ones_no_train("elite_mask", &[cfg.members]);
         Ok(GaussianEnsemble {
             vs,
@@ -123,6 +126,7 @@ impl GaussianEnsemble {
             min_logvar,
             scaler_mu,
             scaler_std,
+            target_scale,
             elite_mask,
             obs_dim,
             act_dim,
@@ -132,7 +136,70 @@ impl GaussianEnsemble {
         })
     }
 
-    /// Mean and log-variance of [Δs, r]: `obs` [B, o] or [E, B, o], `act` likewise; out [E, B, out].
+    /// Stacks models into one ensemble whose members are all of theirs, for batched rollouts
+    /// across candidates: member-specific scalers, scales and log-variance bounds become
+    /// `[E, 1, ·]` tensors. The stack is a copy (no gradients flow back).
+    pub fn stack(models: &[&GaussianEnsemble]) -> Result<GaussianEnsemble> {
+        let Some(first) = models.first() else { bail!("cannot stack zero dynamics models") };
+        if models.iter().any(|m| m.obs_dim != first.obs_dim || m.act_dim != first.act_dim || m.predict_reward != first.predict_reward || m.layers.len() != first.layers.len()) {
+            bail!("cannot stack dynamics models of different shapes");
+        }
+        let vs = nn::VarStore::new(first.vs.device());
+        let root = vs.root();
+        let members: i64 = models.iter().map(|m| m.members).sum();
+        // Per-member copies of a per-model tensor: [E_m, 1, d] for each model, concatenated.
+        let per_member = |f: &dyn Fn(&GaussianEnsemble) -> Tensor| {
+            let parts: Vec<Tensor> = models.iter().map(|m| f(m).reshape([1, 1, -1]).expand([m.members, 1, -1], false)).collect();
+            Tensor::cat(&parts, 0).detach().copy()
+        };
+        let cat = |f: &dyn Fn(&GaussianEnsemble) -> Tensor| Tensor::cat(&models.iter().map(|m| f(m)).collect::<Vec<_>>(), 0).detach().copy();
+        let n = first.layers.len();
+        let layers = (0..n)
+            .map(|i| {
+                let p = if i + 1 == n { &root / "output_layer" } else { &root / "backbones" / i };
+                EnsembleLinear { weight: p.var_copy("weight", &cat(&|m| m.layers[i].weight.shallow_clone())), bias: p.var_copy("bias", &cat(&|m| m.layers[i].bias.shallow_clone())) }
+            })
+            .collect();
+        let var = |name: &str, t: Tensor| root.var_copy(name, &t);
+        Ok(GaussianEnsemble {
+            layers,
+            max_logvar: var("max_logvar", per_member(&|m| m.max_logvar.shallow_clone())),
+            min_logvar: var("min_logvar", per_member(&|m| m.min_logvar.shallow_clone())),
+            scaler_mu: var("scaler_mu", per_member(&|m| m.scaler_mu.shallow_clone())),
+            scaler_std: var("scaler_std", per_member(&|m| m.scaler_std.shallow_clone())),
+            target_scale: var("target_scale", per_member(&|m| m.target_scale.shallow_clone())),
+            elite_mask: var("elite_mask", Tensor::ones([members], (Kind::Float, first.vs.device()))),
+            obs_dim: first.obs_dim,
+            act_dim: first.act_dim,
+            members,
+            predict_reward: first.predict_reward,
+            weight_decay: first.weight_decay.clone(),
+            vs,
+        })
+    }
+
+    /// Sets the input standardisation (mean, std over [s, a]).
+    pub fn set_scaler(&mut self, mu: &Tensor, std: &Tensor) {
+        tch::no_grad(|| {
+            let _ = self.scaler_mu.copy_(mu);
+            let _ = self.scaler_std.copy_(std);
+        });
+    }
+
+    /// Sets the unit in which outputs are predicted ([Δs] or [Δs, r]).
+    pub fn set_target_scale(&mut self, scale: &Tensor) {
+        tch::no_grad(|| {
+            let _ = self.target_scale.copy_(scale);
+        });
+    }
+
+    /// Scale of the Δs outputs.
+    pub fn delta_scale(&self) -> Tensor {
+        self.target_scale.narrow(-1, 0, self.obs_dim)
+    }
+
+    /// Mean and log-variance of [Δs, r] in units of `target_scale`: `obs` [B, o] or [E, B, o],
+    /// `act` likewise; out [E, B, out].
     pub fn forward(&self, obs: &Tensor, act: &Tensor) -> (Tensor, Tensor) {
         let x = (Tensor::cat(&[obs, act], -1) - &self.scaler_mu) / &self.scaler_std;
         let mut h = x;
@@ -156,6 +223,7 @@ impl GaussianEnsemble {
     pub fn sample(&self, obs: &Tensor, act: &Tensor, deterministic: bool) -> (Tensor, Option<Tensor>) {
         let (mean, logvar) = self.forward(obs, act);
         let y = if deterministic { mean } else { &mean + (logvar * 0.5).exp() * mean.randn_like() };
+        let y = y * &self.target_scale;
         let next = y.narrow(-1, 0, self.obs_dim) + obs;
         let reward = self.predict_reward.then(|| y.select(-1, self.obs_dim));
         (next, reward)
@@ -187,10 +255,7 @@ impl GaussianEnsemble {
         let mu = inputs.mean_dim(0, false, Kind::Float);
         let std = inputs.std_dim(0, false, false);
         let std = std.where_self(&std.ge(1e-12), &std.ones_like());
-        tch::no_grad(|| {
-            let _ = self.scaler_mu.copy_(&mu);
-            let _ = self.scaler_std.copy_(&std);
-        });
+        self.set_scaler(&mu, &std);
     }
 
     /// Supervised fit on (s, a, s', r): holdout split, a bootstrap resample per member, early stopping on
@@ -202,7 +267,7 @@ impl GaussianEnsemble {
             (true, Some(r)) => Tensor::cat(&[&delta, &r.view([-1, 1])], -1),
             (true, None) => bail!("this dynamics model predicts rewards but no rewards were given"),
             (false, _) => delta.shallow_clone(),
-        };
+        } / &self.target_scale;
         let holdout = ((n as f64 * cfg.holdout_ratio) as i64).min(cfg.max_holdout);
         if n - holdout < 2 || holdout < 1 {
             bail!("dynamics fit needs at least a few transitions, got {n}");
@@ -215,7 +280,7 @@ impl GaussianEnsemble {
         let (tr_obs, tr_act, tr_y) = (obs.index_select(0, &tr), act.index_select(0, &tr), target.index_select(0, &tr));
         let (ho_obs, ho_act, ho_y) = (obs.index_select(0, &ho), act.index_select(0, &ho), target.index_select(0, &ho));
         self.fit_scaler(&Tensor::cat(&[&tr_obs, &tr_act], -1));
-        let delta_std = delta.std_dim(0, false, false).clamp_min(1e-6);
+        let delta_std = (delta.std_dim(0, false, false) / self.delta_scale()).clamp_min(1e-6);
 
         let mut opt = nn::Adam::default().build(&self.vs, cfg.lr).context("building Adam")?;
         let n_train = n - holdout;
@@ -429,6 +494,27 @@ mod tests {
         }
         let after = f64::try_from(model.dist(&obs).0.mean(Kind::Float)).unwrap();
         assert!((after - 0.5).abs() < 0.15 && (before - 0.5).abs() > 0.3, "mean Δs {before} -> {after}");
+    }
+
+    #[test]
+    fn stacked_models_predict_what_each_model_predicts() {
+        let cfg = DynamicsConfig { members: 1, elites: 1, hidden: vec![8], weight_decay: vec![0.0, 0.0], predict_reward: false, ..DynamicsConfig::default() };
+        let mut a = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
+        let b = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
+        a.set_target_scale(&Tensor::from_slice(&[0.1f32, 2.0, 1.0]));
+        a.set_scaler(&Tensor::from_slice(&[0.5f32, 0.0, 0.0, 0.0, 0.0]), &Tensor::from_slice(&[2.0f32, 1.0, 1.0, 1.0, 3.0]));
+        let st = GaussianEnsemble::stack(&[&a, &b]).unwrap();
+        assert_eq!(st.members, 2);
+        let s = Tensor::randn([5, 3], (Kind::Float, Device::Cpu));
+        let act = Tensor::randn([5, 2], (Kind::Float, Device::Cpu));
+        let (ns, _) = st.sample(&s, &act, true);
+        for (i, m) in [&a, &b].iter().enumerate() {
+            let (nm, _) = m.sample(&s, &act, true);
+            assert!(bool::try_from(ns.get(i as i64).allclose(&nm.get(0), 1e-5, 1e-6, false)).unwrap(), "member {i}");
+        }
+        // Per-member inputs [E, B, ·] also work.
+        let (ns2, _) = st.sample(&s.unsqueeze(0).repeat([2, 1, 1]), &act.unsqueeze(0).repeat([2, 1, 1]), true);
+        assert!(bool::try_from(ns2.allclose(&ns, 1e-5, 1e-6, false)).unwrap());
     }
 
     #[test]

@@ -2,7 +2,9 @@
 //! Each writes `summary.json`, `summary.md` and PNG plots into its own run directory
 //! (`runs/<task>/experiment-<name>/<UTC time>_s<first seed>/`), one sub-directory per seed.
 
-use crate::config::Config;
+use crate::config::{Config, Override};
+use crate::eval::{evaluate, Actor, EvalResult, Policy};
+use crate::rehearsal::{self, Ablation, ContextActor};
 use crate::dynamics::GaussianEnsemble;
 use crate::gym::{Env, GymEnv};
 use crate::rl::{ppo, sac, OnlineReport, OnlineSpec};
@@ -23,15 +25,18 @@ pub struct ExperimentArgs {
     pub steps: Option<i64>,
     pub eval_every: Option<i64>,
     pub quick: bool,
+    /// `--task` was given: restrict multi-task experiments to it.
+    pub task_given: bool,
 }
 
 pub const NAMES: &[&str] = &["sac-online", "ppo-online", "dynamics-fit", "zero-data", "ablation", "limited-data", "mismatch", "finetune"];
 
-pub fn run(name: &str, config: &Config, args: &ExperimentArgs, device: Device) -> Result<()> {
+pub fn run(name: &str, config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
     match name {
         "sac-online" | "ppo-online" => online(name, config, args, device),
         "dynamics-fit" => dynamics_fit(config, args, device),
-        "zero-data" | "ablation" => bail!("experiment `{name}` is not yet implemented (issue #4)"),
+        "zero-data" => zero_data(config, overrides, args, device),
+        "ablation" => ablation(config, overrides, args, device),
         "limited-data" | "mismatch" => bail!("experiment `{name}` is not yet implemented (issue #5)"),
         "finetune" => bail!("experiment `{name}` is not yet implemented (issue #6)"),
         other => bail!("unknown experiment `{other}`; expected one of {}", NAMES.join(", ")),
@@ -262,6 +267,197 @@ fn dynamics_fit(config: &Config, args: &ExperimentArgs, device: Device) -> Resul
     write_json(&exp.path.join("summary.json"), &json!({"experiment": "dynamics-fit", "task": task.name(), "transitions": n, "runs": rows}))?;
     std::fs::write(exp.path.join("summary.md"), &md)?;
     plot(&json!({"title": format!("open-loop rollout error, {}", task.gym_id()), "xlabel": "rollout step", "ylabel": "MSE (standardised state)", "logy": true, "series": curves}), &exp.path.join("plots").join("rollout_error.png"))?;
+    println!("{md}\nwritten to {}", exp.path.display());
+    Ok(())
+}
+
+/// Settings that make a ReDM run finish in well under a minute (pipeline check, not the score).
+fn quick_overrides() -> Vec<Override> {
+    ["redm.e_total=2", "redm.e_model=3", "redm.e_policy=2", "redm.sac_updates_per_epoch=20", "redm.generation_rollouts=16", "redm.planner_trajectories=8", "redm.policy_rollouts=32", "eval.episodes=1"]
+        .iter()
+        .map(|s| Override::set(s))
+        .collect()
+}
+
+/// The shipped config of `task` with the command line's overrides (and the quick ones).
+fn task_config(task: Task, overrides: &[Override], quick: bool, seed: u64) -> Result<Config> {
+    let mut ov: Vec<Override> = if quick { quick_overrides() } else { vec![] };
+    ov.extend(overrides.iter().filter(|o| !o.assignment.starts_with("run.task=")).cloned());
+    ov.push(Override::flag("seed", "run.seed", seed as i64));
+    Config::shipped(task, &ov)
+}
+
+fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episodes: usize, seed: u64, device: Device) -> Result<EvalResult> {
+    let mut env = GymEnv::for_task(task, Some(param))?;
+    evaluate(&mut env, &mut ContextActor::new(sac, task, device), episodes, seed)
+}
+
+fn eval_random(task: Task, param: f64, episodes: usize, seed: u64) -> Result<EvalResult> {
+    let mut env = GymEnv::for_task(task, Some(param))?;
+    let mut policy = Policy::Random { act_dim: task.act_dim(), bound: task.action_bound(), rng: rand::rngs::StdRng::seed_from_u64(seed) };
+    evaluate(&mut env, &mut policy, episodes, seed)
+}
+
+/// Per-iteration metric of a ReDM run's iteration.csv / metrics.jsonl.
+fn iteration_series(dir: &Path, key: &str) -> Result<Vec<f64>> {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
+    let mut out = Vec::new();
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line)?;
+        if v["stream"] == "iteration" {
+            out.push(v[key].as_f64().unwrap_or(f64::NAN));
+        }
+    }
+    Ok(out)
+}
+
+fn mean_over(series: &[Vec<f64>]) -> Vec<f64> {
+    let n = series.iter().map(|s| s.len()).min().unwrap_or(0);
+    (0..n).map(|i| series.iter().map(|s| s[i]).sum::<f64>() / series.len() as f64).collect()
+}
+
+/// Paper Section 4.1 / Figure 1, 2, 11: ReDM trained once per env and seed without data,
+/// evaluated on all five parameter values, against the random policy and an online SAC expert.
+fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
+    let tasks: Vec<Task> = if args.task_given { vec![config.run.task] } else { vec![Task::InvertedPendulum, Task::MountainCar, Task::Acrobot] };
+    let mut exp_cfg = config.clone();
+    exp_cfg.run.task = tasks[0];
+    exp_cfg.run.seed = args.seeds[0];
+    let exp = RunDir::create(&exp_cfg, "experiment-zero-data")?;
+    let mut csv = String::from("task,param,redm_mean,redm_std,random_mean,random_std,expert,relative,beats_random_2se,seeds\n");
+    let mut md = String::from("| task | parameter | ReDM | random | expert (SAC online) | relative score | ReDM > random + 2 SE |\n|---|---|---|---|---|---|---|\n");
+    let (mut fig1, mut fig2, mut fig11) = (vec![], vec![], vec![]);
+    let start = Instant::now();
+    for &task in &tasks {
+        let p = task.param();
+        let episodes = if args.quick { 1 } else { config.eval.episodes };
+        // ReDM per seed: returns[param][seed].
+        let mut redm: Vec<Vec<f64>> = vec![vec![]; p.paper_values.len()];
+        let (mut err, mut err_rand, mut curves) = (vec![], vec![], vec![]);
+        for &seed in &args.seeds {
+            let cfg = task_config(task, overrides, args.quick, seed)?;
+            run::seed_everything(seed);
+            let dir = exp.child(&format!("{}/seed_{seed}", task.name()))?;
+            std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
+            let trained = rehearsal::train(&cfg, dir, false, device)?;
+            for (i, &param) in p.paper_values.iter().enumerate() {
+                redm[i].push(eval_context_policy(&trained.sac, task, param, episodes, seed + 20_000, device)?.mean);
+            }
+            err.push(iteration_series(&trained.run.path, "min_model_error")?);
+            err_rand.push(iteration_series(&trained.run.path, "min_model_error_random")?);
+            curves.push(iteration_series(&trained.run.path, "real_return_mean")?);
+            eprintln!("zero-data {task} seed {seed}: returns {:?} ({:.0} s so far)", redm.iter().map(|v| v.last().copied().unwrap_or(f64::NAN)).collect::<Vec<_>>(), start.elapsed().as_secs_f64());
+        }
+        let x: Vec<usize> = (1..=err.first().map(|e| e.len()).unwrap_or(0)).collect();
+        fig2.push(json!({"label": format!("{task} ReDM"), "x": x, "y": mean_over(&err)}));
+        fig2.push(json!({"label": format!("{task} M^random"), "x": x, "y": mean_over(&err_rand)}));
+        fig11.push(json!({"label": format!("{task} (param {})", p.default), "x": x, "y": mean_over(&curves)}));
+        let mut rel_series = vec![];
+        for (i, &param) in p.paper_values.iter().enumerate() {
+            let randoms: Vec<f64> = args.seeds.iter().map(|&s| eval_random(task, param, episodes, s + 20_000).map(|r| r.mean)).collect::<Result<_>>()?;
+            let expert_steps = if args.quick { 2_000 } else { match task { Task::InvertedPendulum => 30_000, _ => 50_000 } };
+            let mut ecfg = config.clone();
+            ecfg.run.task = task;
+            if args.quick {
+                ecfg.sac.learning_starts = 500;
+            }
+            let edir = exp.child(&format!("{}/expert_{param}", task.name()))?;
+            let spec = OnlineSpec { task, param: Some(param), total_steps: expert_steps, eval_every: expert_steps, eval_episodes: episodes, threshold: None, seed: args.seeds[0], device };
+            let expert = sac::train_online(&spec, &ecfg.sac, &edir)?.1.final_eval_mean;
+            let (rm, rs) = mean_std(&redm[i]);
+            let (qm, qs) = mean_std(&randoms);
+            let rel = (rm - qm) / (expert - qm);
+            let k = (args.seeds.len() as f64).sqrt();
+            let beats = rm - qm > 2.0 * ((rs / k).powi(2) + (qs / k).powi(2)).sqrt();
+            csv += &format!("{},{param},{rm},{rs},{qm},{qs},{expert},{rel},{beats},{}\n", task.name(), args.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(";"));
+            md += &format!("| {task} | {} = {param} | {rm:.1} ± {rs:.1} | {qm:.1} ± {qs:.1} | {expert:.1} | {rel:.2} | {} |\n", p.name, if beats { "yes" } else { "no" });
+            rel_series.push(rel);
+        }
+        fig1.push(json!({"label": task.name(), "x": (1..=p.paper_values.len()).collect::<Vec<_>>(), "y": rel_series}));
+    }
+    let wall = start.elapsed().as_secs_f64();
+    md = format!(
+        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with its shipped config (`configs/<task>.toml`{}), never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}",
+        args.seeds,
+        if args.quick { ", quick settings" } else { "" },
+        if args.quick { 1 } else { config.eval.episodes },
+        args.seeds[0]
+    );
+    std::fs::write(exp.path.join("zero_data.csv"), &csv)?;
+    std::fs::write(exp.path.join("summary.md"), &md)?;
+    plot(&json!({"title": "Figure 1: relative performance of ReDM", "xlabel": "parameter index (see table)", "ylabel": "(ReDM - random) / (expert - random)", "series": fig1}), &exp.path.join("plots/figure1_relative_performance.png"))?;
+    plot(&json!({"title": "Figure 2: minimal model error", "xlabel": "candidate models", "ylabel": "min_M ||M(s,a) - s'||^2", "logy": true, "series": fig2}), &exp.path.join("plots/figure2_min_model_error.png"))?;
+    plot(&json!({"title": "Figure 11: ReDM learning curves (default parameter)", "xlabel": "candidate models", "ylabel": "real return", "series": fig11}), &exp.path.join("plots/figure11_learning_curves.png"))?;
+    println!("{md}\nwritten to {}", exp.path.display());
+    Ok(())
+}
+
+/// Paper Section 4.2 / Figure 6: ReDM, no diversity, no eligibility and M^random on
+/// InvertedPendulum; the policy after the last candidate evaluated in each candidate against the
+/// real environment, from the same real initial states.
+fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
+    let task = Task::InvertedPendulum;
+    let mut exp_cfg = config.clone();
+    exp_cfg.run.task = task;
+    exp_cfg.run.seed = args.seeds[0];
+    let exp = RunDir::create(&exp_cfg, "experiment-ablation")?;
+    let variants = [Ablation::None, Ablation::NoDiversity, Ablation::NoEligibility, Ablation::RandomModels];
+    let steps = 100i64;
+    let mut md = format!("| variant | real return (gravity 1.0) | policy return in its candidates ({steps} steps) | real return ({steps} steps) |\n|---|---|---|---|\n");
+    let mut fig6 = vec![];
+    for v in variants {
+        let name = serde_json::to_value(v)?.as_str().unwrap_or("?").to_string();
+        let (mut finals, mut in_models, mut real_short) = (vec![], vec![], vec![]);
+        for &seed in &args.seeds {
+            let mut ov = overrides.to_vec();
+            ov.push(Override::flag("ablation", "redm.ablation", name.as_str()));
+            if !args.quick {
+                // Figure 6 looks at the first 10 candidates.
+                ov.insert(0, Override::set("redm.e_total=10"));
+            }
+            let cfg = task_config(task, &ov, args.quick, seed)?;
+            run::seed_everything(seed);
+            let dir = exp.child(&format!("{name}/seed_{seed}"))?;
+            let trained = rehearsal::train(&cfg, dir, false, device)?;
+            let episodes = cfg.eval.episodes;
+            finals.push(eval_context_policy(&trained.sac, task, 1.0, episodes, seed + 20_000, device)?.mean);
+            // Same real initial states for the candidates and the real env.
+            let mut env = GymEnv::for_task(task, Some(1.0))?;
+            let mut starts: Vec<f32> = Vec::new();
+            let mut real = Vec::new();
+            for e in 0..episodes.max(5) as u64 {
+                let obs = env.reset(Some(seed + 30_000 + e))?;
+                starts.extend(&obs);
+                let mut actor = ContextActor::new(&trained.sac, task, device);
+                let (mut o, mut ret) = (obs, 0.0);
+                for _ in 0..steps {
+                    let st = env.step(&actor.act(&o))?;
+                    ret += st.reward;
+                    if st.done() {
+                        break;
+                    }
+                    o = st.obs;
+                }
+                real.push(ret);
+            }
+            let starts = Tensor::from_slice(&starts).view([-1, task.obs_dim() as i64]).to_device(device);
+            let stacked = crate::dynamics::GaussianEnsemble::stack(&trained.models.iter().collect::<Vec<_>>())?;
+            let r = rehearsal::returns_in_models(&stacked, &trained.sac, task, &starts, steps);
+            let real_mean = real.iter().sum::<f64>() / real.len() as f64;
+            if seed == args.seeds[0] {
+                let mut rel: Vec<f64> = r.iter().map(|x| x - real_mean).collect();
+                rel.sort_by(|a, b| a.total_cmp(b));
+                fig6.push(json!({"label": name, "x": (1..=rel.len()).collect::<Vec<_>>(), "y": rel}));
+            }
+            in_models.push(r.iter().sum::<f64>() / r.len().max(1) as f64);
+            real_short.push(real_mean);
+        }
+        let ((fm, fs), (im, is), (rm, rs)) = (mean_std(&finals), mean_std(&in_models), mean_std(&real_short));
+        md += &format!("| {name} | {fm:.1} ± {fs:.1} | {im:.1} ± {is:.1} | {rm:.1} ± {rs:.1} |\n");
+    }
+    let md = format!("# Ablation on InvertedPendulum (paper Section 4.2)\n\nSeeds {:?}{}.\n\n{md}", args.seeds, if args.quick { ", quick settings" } else { ", 10 candidates per run" });
+    std::fs::write(exp.path.join("summary.md"), &md)?;
+    plot(&json!({"title": "Figure 6: sorted (return in candidate - real return)", "xlabel": "candidate (sorted)", "ylabel": "relative performance", "series": fig6}), &exp.path.join("plots/figure6_relative_performance.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }

@@ -9,6 +9,7 @@
 //! - [`encoder`]: context encoders φ (Transformer, GRU) [Eq. 1]
 //! - [`rl`]: SAC (`rl::sac`), PPO (`rl::ppo`), replay buffers (`rl::buffer`)
 //! - [`checkpoint`]: atomic safetensors checkpoints of several VarStores
+//! - [`rehearsal`]: ReDM — candidate generation (Alg. 2), policy optimisation (Alg. 3), the loop (Alg. 4)
 //! - [`eval`]: policy evaluation in real environments
 //! - [`experiments`]: `redm experiment NAME`, runs that train for real and write their numbers
 //! - [`bench`]: side-by-side benchmarks against reference implementations
@@ -22,6 +23,7 @@ pub mod eval;
 pub mod experiments;
 pub mod gym;
 pub mod nn;
+pub mod rehearsal;
 pub mod rl;
 pub mod run;
 pub mod tasks;

@@ -198,6 +198,7 @@ fn real_main(cli: Cli) -> Result<()> {
         Command::Bench { which: Bench::Bridge { task, .. } } => Some(task),
         _ => None,
     };
+    let task_given = task_args.is_some_and(|t| t.task.is_some());
     let mut ov = overrides(common, task_args);
     if let Command::Eval { policy, episodes, .. } = &cli.command {
         if let Some(p) = policy {
@@ -207,7 +208,18 @@ fn real_main(cli: Cli) -> Result<()> {
             ov.push(Override::flag("episodes", "eval.episodes", *n as i64));
         }
     }
-    let config = Config::load(common.config.as_deref(), &ov)?;
+    // A resumed run continues with the configuration it was started with.
+    let config_file = match &cli.command {
+        Command::Train { resume: Some(dir), .. } => Some(dir.join("config.toml")),
+        _ => common.config.clone(),
+    };
+    let mut config = Config::load(config_file.as_deref(), &ov)?;
+    // `redm train --task T` without --config trains with T's shipped config (configs/<task>.toml).
+    if matches!(cli.command, Command::Train { resume: None, .. }) && config_file.is_none() {
+        if let Ok(shipped) = Config::shipped(config.run.task, &ov) {
+            config = shipped;
+        }
+    }
     let device = run::setup_torch(&config)?;
 
     match cli.command {
@@ -260,7 +272,17 @@ fn real_main(cli: Cli) -> Result<()> {
             let dir = RunDir::create(&config, "bench-bridge")?;
             redm::bench::bridge(task, config.run.param.unwrap_or(task.param().default), steps, repeats, &mut rng, config.run.seed, &dir)
         }
-        Command::Train { .. } => not_yet("training (ReDM, Algorithm 4)", 4),
+        Command::Train { resume, .. } => {
+            run::seed_everything(config.run.seed);
+            let (dir, resuming) = match resume {
+                Some(d) => (RunDir { path: d }, true),
+                None => (RunDir::create(&config, if config.redm.ablation == redm::rehearsal::Ablation::None { "redm".to_string() } else { format!("redm-{}", serde_json::to_value(config.redm.ablation)?.as_str().unwrap_or("ablation")) }.as_str())?, false),
+            };
+            let t0 = std::time::Instant::now();
+            let trained = redm::rehearsal::train(&config, dir, resuming, device)?;
+            println!("trained {} candidate models in {:.0} s; run directory {}", trained.models.len(), t0.elapsed().as_secs_f64(), trained.run.path.display());
+            Ok(())
+        }
         Command::Export { .. } => not_yet("TorchScript export", 6),
         Command::Finetune { .. } => not_yet("online fine-tuning", 6),
         Command::Collect { .. } => not_yet("dataset collection", 5),
@@ -269,8 +291,8 @@ fn real_main(cli: Cli) -> Result<()> {
                 .split(',')
                 .map(|s| s.trim().parse::<u64>().map_err(|e| anyhow::anyhow!("--seeds {seeds}: `{s}` is not a seed: {e}")))
                 .collect::<Result<Vec<_>>>()?;
-            let args = redm::experiments::ExperimentArgs { seeds, steps, eval_every, quick };
-            redm::experiments::run(&name, &config, &args, device)
+            let args = redm::experiments::ExperimentArgs { seeds, steps, eval_every, quick, task_given };
+            redm::experiments::run(&name, &config, &ov, &args, device)
         }
     }
 }

@@ -178,6 +178,7 @@ impl MetricsWriter {
             .map(|c| match record.get(c) {
                 None | Some(Value::Null) => String::new(),
                 Some(Value::String(s)) => s.replace(',', ";"),
+                Some(v @ Value::Array(_)) => v.to_string().replace(',', ";"),
                 Some(v) => v.to_string(),
             })
             .collect();

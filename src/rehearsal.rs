@@ -1,0 +1,605 @@
+//! ReDM: policy rehearsal on generated candidate dynamics models, with zero interaction data
+//! (paper Section 3.3 and Appendix B).
+//!
+//! - [`generate_candidate`] is Algorithm 2: a new Gaussian model T_μ(s'|s, a) is trained by PPO as
+//!   an agent whose observation is (s, a) and whose action is Δs, on rollouts of the current
+//!   meta-policy, with reward -r^c(s') + λ r^e(s') (Eq. 3): r^c(s') = E_{a'~π(·|s',z')} r(s', a', s'')
+//!   (Eq. 2, estimated from policy samples) and r^e(s') = max over N random-policy trajectories from
+//!   s' in the candidate model of their discounted return (random-shooting planner).
+//! - [`optimize_policy`] is Algorithm 3: context-conditioned SAC on rollouts in the candidate set,
+//!   each trajectory in one candidate.
+//! - [`train`] is Algorithm 4: E_total iterations of generate → add → optimise, with evaluation in
+//!   the real environment (return and the minimal model error Δ of Section 4.2) and a checkpoint
+//!   after every iteration.
+//!
+//! Rollouts run under `no_grad`, batched over trajectories, candidate models (stacked into one
+//! ensemble), planner trajectories and time.
+
+use crate::checkpoint::write_atomic;
+use crate::config::Config;
+use crate::dynamics::{DynamicsConfig, GaussianEnsemble};
+use crate::encoder::transition_features;
+use crate::eval::{evaluate, Actor};
+use crate::gym::GymEnv;
+use crate::nn::{gaussian_log_prob, Mlp};
+use crate::record;
+use crate::rl::buffer::ReplayBuffer;
+use crate::rl::ppo::{self, GaussianPolicy, PpoBatch, PpoConfig};
+use crate::rl::sac::Sac;
+use crate::run::{MetricsWriter, RunDir};
+use crate::tasks::Task;
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+use tch::nn::{self as tnn, Module, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+/// Which parts of the model-generation reward are used (paper Section 4.2 ablations).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ablation {
+    /// Full ReDM: -r^c + λ r^e.
+    None,
+    /// Eligibility only: λ r^e.
+    NoDiversity,
+    /// Diversity only: -r^c.
+    NoEligibility,
+    /// M^random: candidates with random parameters, no generation.
+    RandomModels,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RedmConfig {
+    /// λ of Eq. 3 (paper Table 2: 0.2).
+    pub lambda: f64,
+    /// N: random-policy trajectories per state for r^e (Table 2: 50).
+    pub planner_trajectories: i64,
+    /// Length of each planner trajectory (the paper does not give it; 10 keeps the planner, the
+    /// dominant cost, at ~6 GFLOP per PPO epoch for a 2x64 model).
+    pub planner_horizon: i64,
+    pub planner_gamma: f64,
+    /// H: rollout horizon of generation and policy optimisation (Table 2: 20).
+    pub horizon: i64,
+    /// E_model: PPO epochs per candidate (Table 2: 200).
+    pub e_model: usize,
+    /// E_policy: policy-optimisation epochs per iteration (Table 2: 20).
+    pub e_policy: usize,
+    /// E_total: iterations, i.e. candidates generated (Table 2: 25).
+    pub e_total: usize,
+    /// Hidden widths of a candidate model (small: the planner multiplies its cost by N x planner_horizon).
+    pub model_hidden: Vec<i64>,
+    /// A candidate predicts Δs in units of `delta_scale` x half the state-bound range per dimension.
+    pub delta_scale: f64,
+    /// Std of the rehearsal initial states per dimension (paper: N(0, I), i.e. 1; one value is
+    /// broadcast), clipped to the task's state bounds.
+    pub init_scale: Vec<f64>,
+    /// Trajectories per PPO epoch of model generation.
+    pub generation_rollouts: i64,
+    /// Policy samples per state for the r^c estimate.
+    pub rc_samples: i64,
+    /// Trajectories per policy-optimisation epoch (spread evenly over the candidates).
+    pub policy_rollouts: i64,
+    /// SAC updates per policy-optimisation epoch.
+    pub sac_updates_per_epoch: usize,
+    /// Capacity of the meta-policy's replay buffer (transitions).
+    pub buffer_size: i64,
+    pub ablation: Ablation,
+    /// Evaluate in the real environment (return, minimal model error) every this many iterations
+    /// (0: never). Training never uses what it sees there.
+    pub eval_every: usize,
+    /// PPO of model generation (the model is the agent).
+    pub generator: PpoConfig,
+}
+
+impl Default for RedmConfig {
+    fn default() -> Self {
+        RedmConfig {
+            lambda: 0.2,
+            planner_trajectories: 50,
+            planner_horizon: 10,
+            planner_gamma: 0.99,
+            horizon: 20,
+            e_model: 200,
+            e_policy: 20,
+            e_total: 25,
+            model_hidden: vec![64, 64],
+            delta_scale: 0.1,
+            init_scale: vec![1.0],
+            generation_rollouts: 64,
+            rc_samples: 4,
+            policy_rollouts: 128,
+            sac_updates_per_epoch: 100,
+            buffer_size: 200_000,
+            ablation: Ablation::None,
+            eval_every: 1,
+            generator: PpoConfig { lr: 1e-3, anneal_lr: false, update_epochs: 5, minibatches: 4, hidden: vec![64, 64], ..PpoConfig::default() },
+        }
+    }
+}
+
+impl RedmConfig {
+    pub fn validate(&self, task: Task) -> Result<()> {
+        let n = self.init_scale.len();
+        if n != 1 && n != task.obs_dim() {
+            bail!("key `redm.init_scale`: expected 1 or {} values for {task}, got {n}", task.obs_dim());
+        }
+        for (k, v) in [("horizon", self.horizon), ("planner_trajectories", self.planner_trajectories), ("planner_horizon", self.planner_horizon), ("generation_rollouts", self.generation_rollouts), ("policy_rollouts", self.policy_rollouts), ("rc_samples", self.rc_samples)] {
+            if v < 1 {
+                bail!("key `redm.{k}`: expected at least 1, got {v}");
+            }
+        }
+        if self.e_total == 0 {
+            bail!("key `redm.e_total`: expected at least 1 iteration");
+        }
+        Ok(())
+    }
+}
+
+/// A fresh candidate model (E = 1, Δs only) with the input scaler and output unit set from the
+/// task's bounds, so that the same network size suits tasks whose states differ in scale by 1000x.
+pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<GaussianEnsemble> {
+    let dcfg = DynamicsConfig { members: 1, elites: 1, hidden: cfg.model_hidden.clone(), weight_decay: vec![0.0; cfg.model_hidden.len() + 1], predict_reward: false, ..DynamicsConfig::default() };
+    let mut m = GaussianEnsemble::new(task.obs_dim() as i64, task.act_dim() as i64, &dcfg, device)?;
+    let (lo, hi) = task.state_bounds();
+    let mid: Vec<f32> = lo.iter().zip(&hi).map(|(l, h)| ((l + h) / 2.0) as f32).collect();
+    let half: Vec<f32> = lo.iter().zip(&hi).map(|(l, h)| ((h - l) / 2.0) as f32).collect();
+    let mut mu = mid.clone();
+    mu.extend(vec![0.0f32; task.act_dim()]);
+    let mut std = half.clone();
+    std.extend(vec![task.action_bound() as f32; task.act_dim()]);
+    m.set_scaler(&Tensor::from_slice(&mu).to_device(device), &Tensor::from_slice(&std).to_device(device));
+    let scale: Vec<f32> = half.iter().map(|h| h * cfg.delta_scale as f32).collect();
+    m.set_target_scale(&Tensor::from_slice(&scale).to_device(device));
+    Ok(m)
+}
+
+/// Rehearsal initial states: N(0, diag(init_scale²)) clipped to the state bounds.
+pub fn initial_states(task: Task, cfg: &RedmConfig, n: i64, device: Device) -> Tensor {
+    let scale = if cfg.init_scale.len() == 1 { vec![cfg.init_scale[0] as f32; task.obs_dim()] } else { cfg.init_scale.iter().map(|&v| v as f32).collect() };
+    let s = task.initial_states(n, device) * Tensor::from_slice(&scale).to_device(device);
+    task.clip_to_bounds(&s)
+}
+
+/// Per-trajectory context windows of the policy: the last K transitions (s, a, s' - s).
+struct Windows {
+    window: Tensor,
+    valid: Tensor,
+}
+
+impl Windows {
+    fn new(n: i64, k: i64, feature_dim: i64, device: Device) -> Windows {
+        Windows { window: Tensor::zeros([n, k.max(1), feature_dim], (Kind::Float, device)), valid: Tensor::zeros([n, k.max(1)], (Kind::Bool, device)) }
+    }
+
+    /// Appends one transition per trajectory (the oldest drops out).
+    fn push(&mut self, feat: &Tensor) {
+        let k = self.window.size()[1];
+        self.window = Tensor::cat(&[self.window.narrow(1, 1, k - 1), feat.unsqueeze(1)], 1);
+        let ones = Tensor::ones([feat.size()[0], 1], (Kind::Bool, feat.device()));
+        self.valid = Tensor::cat(&[self.valid.narrow(1, 1, k - 1), ones], 1);
+    }
+}
+
+fn policy_action(sac: &Sac, s: &Tensor, w: (&Tensor, &Tensor), deterministic: bool) -> Tensor {
+    if sac.context_len > 0 {
+        sac.act(s, Some(w), deterministic)
+    } else {
+        sac.act(s, None, deterministic)
+    }
+}
+
+/// One batch of H-step rollouts of the meta-policy in candidate models; time-major lists of
+/// `[B, ·]` tensors. Trajectory b runs in member `b / per_model` of the (stacked) models.
+struct Rollout {
+    obs: Vec<Tensor>,
+    act: Vec<Tensor>,
+    next_obs: Vec<Tensor>,
+    /// The model's sampled output in its own units (its PPO "action") and its log-probability.
+    y: Vec<Tensor>,
+    model_log_prob: Vec<Tensor>,
+    reward: Vec<Tensor>,
+    terminal: Vec<Tensor>,
+    /// 1 while the trajectory has not terminated before step t.
+    alive: Vec<Tensor>,
+    /// Policy windows before acting at s_{t+1} (for r^c) — index t holds the window after step t.
+    windows_after: Vec<(Tensor, Tensor)>,
+    /// The policy's action at s_H (bootstraps the model's value at the horizon).
+    final_action: Tensor,
+}
+
+/// Rolls out `horizon` steps from `s0` ([members x per_model, o]).
+fn rollout(models: &GaussianEnsemble, per_model: i64, sac: &Sac, task: Task, horizon: i64, s0: &Tensor) -> Rollout {
+    tch::no_grad(|| {
+        let device = s0.device();
+        let m = models.members;
+        let n = m * per_model;
+        let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+        let mut s = s0.shallow_clone();
+        let mut win = Windows::new(n, sac.context_len, 2 * o + a, device);
+        let mut alive = Tensor::ones([n], (Kind::Float, device));
+        let scale = models.delta_scale();
+        let mut r = Rollout { obs: vec![], act: vec![], next_obs: vec![], y: vec![], model_log_prob: vec![], reward: vec![], terminal: vec![], alive: vec![], windows_after: vec![], final_action: Tensor::new() };
+        for _ in 0..horizon {
+            let act = policy_action(sac, &s, (&win.window, &win.valid), false);
+            let (mean, logvar) = models.forward(&s.view([m, per_model, o]), &act.view([m, per_model, a]));
+            let log_std = &logvar * 0.5;
+            let y = &mean + log_std.exp() * mean.randn_like();
+            let lp = gaussian_log_prob(&y, &mean, &log_std).sum_dim_intlist(-1, false, Kind::Float).view([n]);
+            let s_next = task.clip_to_bounds(&(s.view([m, per_model, o]) + &y * &scale).view([n, o]));
+            let term = task.terminal(&s_next);
+            let rew = task.reward(&s, &act, &s_next);
+            win.push(&transition_features(&s, &act, &s_next));
+            r.obs.push(s.shallow_clone());
+            r.act.push(act);
+            r.next_obs.push(s_next.shallow_clone());
+            r.y.push(y.view([n, o]));
+            r.model_log_prob.push(lp);
+            r.reward.push(rew);
+            r.terminal.push(term.shallow_clone());
+            r.alive.push(alive.shallow_clone());
+            r.windows_after.push((win.window.shallow_clone(), win.valid.shallow_clone()));
+            alive = &alive * (1.0 - term.to_kind(Kind::Float));
+            s = s_next;
+        }
+        r.final_action = policy_action(sac, &s, (&win.window, &win.valid), false);
+        r
+    })
+}
+
+/// Model-generation reward terms for every step of a rollout in `model` (E = 1).
+struct ModelReward {
+    /// r^c(s_{t+1}) and r^e(s_{t+1}), [H, B] (0 where s_{t+1} is terminal).
+    rc: Tensor,
+    re: Tensor,
+}
+
+fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, task: Task, cfg: &RedmConfig) -> ModelReward {
+    tch::no_grad(|| {
+        let h = r.next_obs.len() as i64;
+        let n = r.next_obs[0].size()[0];
+        let o = task.obs_dim() as i64;
+        let next = Tensor::stack(&r.next_obs, 0).view([h * n, o]);
+        let live = Tensor::stack(&r.terminal, 0).logical_not().view([h * n]).to_kind(Kind::Float);
+        // r^c (Eq. 2): E_{a' ~ π(·|s', z')} r(s', a', s''), s'' ~ T_μ(s', a'), rc_samples samples.
+        let c = cfg.rc_samples;
+        let wins: Vec<Tensor> = r.windows_after.iter().map(|w| w.0.shallow_clone()).collect();
+        let vals: Vec<Tensor> = r.windows_after.iter().map(|w| w.1.shallow_clone()).collect();
+        let (kw, f) = (wins[0].size()[1], wins[0].size()[2]);
+        let window = Tensor::stack(&wins, 0).view([h * n, kw, f]).repeat_interleave_self_int(c, 0, None);
+        let valid = Tensor::stack(&vals, 0).view([h * n, kw]).repeat_interleave_self_int(c, 0, None);
+        let s1 = next.repeat_interleave_self_int(c, 0, None);
+        let a1 = policy_action(sac, &s1, (&window, &valid), false);
+        let (s2, _) = model.sample(&s1, &a1, false);
+        let s2 = task.clip_to_bounds(&s2.select(0, 0));
+        let rc = task.reward(&s1, &a1, &s2).view([h * n, c]).mean_dim(1, false, Kind::Float) * &live;
+        // r^e: best discounted return of N uniform-random trajectories from s' in the model.
+        let np = cfg.planner_trajectories;
+        let mut s = next.repeat_interleave_self_int(np, 0, None);
+        let rows = s.size()[0];
+        let b = task.action_bound();
+        let mut ret = Tensor::zeros([rows], (Kind::Float, s.device()));
+        let mut alive = live.repeat_interleave_self_int(np, 0, None);
+        let mut disc = 1.0;
+        for _ in 0..cfg.planner_horizon {
+            let act = Tensor::rand([rows, task.act_dim() as i64], (Kind::Float, s.device())) * (2.0 * b) - b;
+            let (sn, _) = model.sample(&s, &act, false);
+            let sn = task.clip_to_bounds(&sn.select(0, 0));
+            ret = ret + task.reward(&s, &act, &sn) * &alive * disc;
+            alive = &alive * task.terminal(&sn).logical_not().to_kind(Kind::Float);
+            disc *= cfg.planner_gamma;
+            s = sn;
+        }
+        let re = ret.view([h * n, np]).amax(&[1i64][..], false) * &live;
+        ModelReward { rc: rc.view([h, n]), re: re.view([h, n]) }
+    })
+}
+
+/// Statistics of one generated candidate.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct GenerationStats {
+    pub rc_mean: f64,
+    pub re_mean: f64,
+    pub model_reward_mean: f64,
+    pub policy_reward_in_model: f64,
+    pub ppo: ppo::PpoStats,
+    pub seconds: f64,
+}
+
+/// Algorithm 2: trains a new candidate model by PPO against the current meta-policy.
+pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, device: Device) -> Result<(GaussianEnsemble, GenerationStats)> {
+    let start = Instant::now();
+    let model = new_candidate(task, cfg, device)?;
+    let mut stats = GenerationStats::default();
+    if cfg.ablation == Ablation::RandomModels {
+        stats.seconds = start.elapsed().as_secs_f64();
+        return Ok((model, stats));
+    }
+    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    let gcfg = &cfg.generator;
+    let vvs = tnn::VarStore::new(device);
+    let value: Mlp = ppo::value_net(vvs.root(), o + a, &gcfg.hidden);
+    let mut mopt = tnn::Adam { eps: 1e-5, ..Default::default() }.build(&model.vs, gcfg.lr)?;
+    let mut vopt = tnn::Adam { eps: 1e-5, ..Default::default() }.build(&vvs, gcfg.lr)?;
+    let mut params = model.vs.trainable_variables();
+    params.extend(vvs.trainable_variables());
+    let (use_rc, use_re) = match cfg.ablation {
+        Ablation::NoDiversity => (0.0, 1.0),
+        Ablation::NoEligibility => (1.0, 0.0),
+        _ => (1.0, 1.0),
+    };
+    let n = cfg.generation_rollouts;
+    let h = cfg.horizon;
+    for epoch in 0..cfg.e_model {
+        let r = rollout(&model, n, sac, task, h, &initial_states(task, cfg, n, device));
+        let mr = model_reward(&model, &r, sac, task, cfg);
+        let reward = -&mr.rc * use_rc + &mr.re * (cfg.lambda * use_re);
+        let alive = Tensor::stack(&r.alive, 0);
+        let obs = Tensor::cat(&[Tensor::stack(&r.obs, 0), Tensor::stack(&r.act, 0)], -1);
+        let mut next_act: Vec<Tensor> = r.act[1..].iter().map(|t| t.shallow_clone()).collect();
+        next_act.push(r.final_action.shallow_clone());
+        let next_obs = Tensor::cat(&[Tensor::stack(&r.next_obs, 0), Tensor::stack(&next_act, 0)], -1);
+        let terminated = Tensor::stack(&r.terminal, 0).to_kind(Kind::Float);
+        let last = Tensor::zeros([h, n], (Kind::Float, device));
+        let _ = last.get(h - 1).fill_(1.0);
+        let dones = terminated.maximum(&last);
+        let (values, next_values) = tch::no_grad(|| (value.forward(&obs).squeeze_dim(-1), value.forward(&next_obs).squeeze_dim(-1)));
+        let (adv, ret) = ppo::gae(&reward, &values, &next_values, &terminated, &dones, gcfg.gamma, gcfg.gae_lambda);
+        // Only steps before a terminal state are the model's experience.
+        let keep = alive.view([-1]).gt(0.5).nonzero().squeeze_dim(-1);
+        let flat = |t: &Tensor| t.reshape([h * n, -1]).index_select(0, &keep);
+        let batch = PpoBatch {
+            obs: flat(&obs),
+            actions: flat(&Tensor::stack(&r.y, 0)),
+            log_probs: flat(&Tensor::stack(&r.model_log_prob, 0)).squeeze_dim(-1),
+            advantages: flat(&adv).squeeze_dim(-1),
+            returns: flat(&ret).squeeze_dim(-1),
+            values: flat(&values).squeeze_dim(-1),
+        };
+        let value_fn = |x: &Tensor| value.forward(x);
+        let st = ppo::update(&model as &dyn GaussianPolicy, &value_fn, &mut [&mut mopt, &mut vopt], &params, &batch, gcfg);
+        if epoch + 1 == cfg.e_model {
+            let live_n = f64::try_from(alive.sum(Kind::Float))?.max(1.0);
+            let masked_mean = |t: &Tensor| f64::try_from((t * &alive).sum(Kind::Float)).unwrap_or(f64::NAN) / live_n;
+            stats.rc_mean = masked_mean(&mr.rc);
+            stats.re_mean = masked_mean(&mr.re);
+            stats.model_reward_mean = masked_mean(&reward);
+            stats.policy_reward_in_model = masked_mean(&Tensor::stack(&r.reward, 0));
+            stats.ppo = st;
+        }
+    }
+    stats.seconds = start.elapsed().as_secs_f64();
+    Ok((model, stats))
+}
+
+/// What one round of policy optimisation measured.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PolicyStats {
+    /// Mean undiscounted H-step return of the policy in each candidate (last epoch).
+    pub return_per_model: Vec<f64>,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    pub seconds: f64,
+}
+
+/// Algorithm 3: context-SAC on rollouts in the candidate set, trajectories spread evenly over
+/// the candidates.
+pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, device: Device) -> Result<PolicyStats> {
+    let start = Instant::now();
+    let m = candidates.members;
+    let per_model = (cfg.policy_rollouts + m - 1) / m;
+    let mut stats = PolicyStats::default();
+    for _ in 0..cfg.e_policy {
+        let r = rollout(candidates, per_model, sac, task, cfg.horizon, &initial_states(task, cfg, m * per_model, device));
+        // [B, H, ·] per trajectory; store the steps before termination as one episode.
+        let bt = |v: &Vec<Tensor>| Tensor::stack(v, 1);
+        let (obs, act, next, rew, term, alive) = (bt(&r.obs), bt(&r.act), bt(&r.next_obs), bt(&r.reward), bt(&r.terminal).to_kind(Kind::Float), bt(&r.alive));
+        let lengths: Vec<i64> = Vec::try_from(alive.sum_dim_intlist(1, false, Kind::Int64))?;
+        for (i, &len) in lengths.iter().enumerate() {
+            if len == 0 {
+                continue;
+            }
+            let i = i as i64;
+            let cut = |t: &Tensor| t.get(i).narrow(0, 0, len);
+            buffer.push(&cut(&obs), &cut(&act), &cut(&rew), &cut(&next), &cut(&term), true);
+        }
+        let returns = (rew * &alive).sum_dim_intlist(1, false, Kind::Float).view([m, per_model]).mean_dim(1, false, Kind::Float);
+        stats.return_per_model = Vec::try_from(returns.to_kind(Kind::Double))?;
+        for _ in 0..cfg.sac_updates_per_epoch {
+            let st = sac.update(buffer);
+            stats.critic_loss = st.critic_loss;
+            stats.alpha = st.alpha;
+            if let Some(l) = st.actor_loss {
+                stats.actor_loss = l;
+            }
+        }
+    }
+    stats.seconds = start.elapsed().as_secs_f64();
+    Ok(stats)
+}
+
+/// Mean undiscounted `steps`-step return of the policy in each member of `models`, every member
+/// starting from the same states `starts` [n, o] (paper Figure 6 compares these with the real env).
+pub fn returns_in_models(models: &GaussianEnsemble, sac: &Sac, task: Task, starts: &Tensor, steps: i64) -> Vec<f64> {
+    let m = models.members;
+    let n = starts.size()[0];
+    let r = rollout(models, n, sac, task, steps, &starts.repeat([m, 1]));
+    let total = (Tensor::stack(&r.reward, 1) * Tensor::stack(&r.alive, 1)).sum_dim_intlist(1, false, Kind::Float);
+    Vec::try_from(total.view([m, n]).mean_dim(1, false, Kind::Float).to_kind(Kind::Double)).unwrap_or_default()
+}
+
+/// The adaptive policy acting in a real environment: it keeps the rolling window of the last K
+/// transitions it has seen (the run-time context c_t of Eq. 1) and records them.
+pub struct ContextActor<'a> {
+    pub sac: &'a Sac,
+    pub device: Device,
+    pub deterministic: bool,
+    win: Windows,
+    last: Option<(Vec<f32>, Vec<f32>)>,
+    /// (s, a, s') of every step whose successor was observed.
+    pub transitions: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>,
+    feature_dim: i64,
+}
+
+impl<'a> ContextActor<'a> {
+    pub fn new(sac: &'a Sac, task: Task, device: Device) -> ContextActor<'a> {
+        let f = 2 * task.obs_dim() as i64 + task.act_dim() as i64;
+        ContextActor { sac, device, deterministic: true, win: Windows::new(1, sac.context_len, f, device), last: None, transitions: vec![], feature_dim: f }
+    }
+}
+
+impl Actor for ContextActor<'_> {
+    fn reset(&mut self) {
+        self.win = Windows::new(1, self.sac.context_len, self.feature_dim, self.device);
+        self.last = None;
+    }
+
+    fn act(&mut self, obs: &[f32]) -> Vec<f32> {
+        let row = |v: &[f32]| Tensor::from_slice(v).to_device(self.device).unsqueeze(0);
+        let s = row(obs);
+        if let Some((ps, pa)) = self.last.take() {
+            self.win.push(&transition_features(&row(&ps), &row(&pa), &s));
+            self.transitions.push((ps, pa, obs.to_vec()));
+        }
+        let a = policy_action(self.sac, &s, (&self.win.window, &self.win.valid), self.deterministic);
+        let a: Vec<f32> = Vec::try_from(a.view([-1])).unwrap_or_default();
+        self.last = Some((obs.to_vec(), a.clone()));
+        a
+    }
+}
+
+/// Minimal model error Δ (paper Section 4.2): mean over real transitions of
+/// min_M ||M(s, a) - s'||² with M's mean prediction.
+pub fn minimal_model_error(models: &GaussianEnsemble, transitions: &[(Vec<f32>, Vec<f32>, Vec<f32>)], task: Task, device: Device) -> f64 {
+    if transitions.is_empty() {
+        return f64::NAN;
+    }
+    let n = transitions.len() as i64;
+    let flat = |f: &dyn Fn(&(Vec<f32>, Vec<f32>, Vec<f32>)) -> &Vec<f32>| {
+        let v: Vec<f32> = transitions.iter().flat_map(|t| f(t).iter().copied()).collect();
+        Tensor::from_slice(&v).to_device(device).view([n, -1])
+    };
+    let (s, a, s2) = (flat(&|t| &t.0), flat(&|t| &t.1), flat(&|t| &t.2));
+    tch::no_grad(|| {
+        let (pred, _) = models.sample(&s, &a, true);
+        let pred = task.clip_to_bounds(&pred.view([-1, task.obs_dim() as i64])).view([models.members, n, -1]);
+        let err = (pred - s2).square().sum_dim_intlist(-1, false, Kind::Float);
+        f64::try_from(err.amin(&[0i64][..], false).mean(Kind::Float)).unwrap_or(f64::NAN)
+    })
+}
+
+/// Progress of a ReDM run, saved with every checkpoint.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Iterations completed (candidates in the set).
+    pub iterations: usize,
+    pub redm_version: String,
+    pub seed: u64,
+}
+
+fn save_checkpoint(dir: &Path, sac: &Sac, models: &[GaussianEnsemble], random_models: &[GaussianEnsemble], state: &TrainState) -> Result<()> {
+    let ck = dir.join("checkpoints");
+    std::fs::create_dir_all(ck.join("models"))?;
+    std::fs::create_dir_all(ck.join("random_models"))?;
+    // Models are written once; the policy and the state are replaced atomically, state last.
+    for (sub, set) in [("models", models), ("random_models", random_models)] {
+        for (i, m) in set.iter().enumerate() {
+            let p = ck.join(sub).join(format!("model_{i:03}.safetensors"));
+            if !p.exists() {
+                m.save(&p)?;
+            }
+        }
+    }
+    sac.save(&ck.join("policy.safetensors"))?;
+    write_atomic(&ck.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())
+}
+
+fn load_models(dir: &Path, n: usize, task: Task, cfg: &RedmConfig, device: Device) -> Result<Vec<GaussianEnsemble>> {
+    (0..n)
+        .map(|i| {
+            let mut m = new_candidate(task, cfg, device)?;
+            m.load(&dir.join(format!("model_{i:03}.safetensors")))?;
+            Ok(m)
+        })
+        .collect()
+}
+
+/// What `train` returns.
+pub struct Trained {
+    pub sac: Sac,
+    pub models: Vec<GaussianEnsemble>,
+    pub run: RunDir,
+}
+
+/// Builds the meta-policy (context SAC) of a ReDM run.
+pub fn new_policy(config: &Config, device: Device) -> Result<Sac> {
+    let task = config.run.task;
+    Sac::new(task.obs_dim() as i64, task.act_dim() as i64, task.action_bound(), &config.sac, Some(&config.encoder), device)
+}
+
+/// Algorithm 4. `resume`: continue the run in that directory from its last checkpoint.
+pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Result<Trained> {
+    let task = config.run.task;
+    let cfg = &config.redm;
+    cfg.validate(task)?;
+    let mut sac = new_policy(config, device)?;
+    let ck = run.path.join("checkpoints");
+    let mut state = TrainState { iterations: 0, redm_version: env!("CARGO_PKG_VERSION").into(), seed: config.run.seed };
+    let (mut models, mut random_models) = (Vec::new(), Vec::new());
+    if resume {
+        let text = std::fs::read_to_string(ck.join("state.json")).with_context(|| format!("{}: no checkpoint to resume from", ck.join("state.json").display()))?;
+        state = serde_json::from_str(&text).with_context(|| format!("{}: not a redm train state", ck.join("state.json").display()))?;
+        sac.load(&ck.join("policy.safetensors"))?;
+        models = load_models(&ck.join("models"), state.iterations, task, cfg, device)?;
+        random_models = load_models(&ck.join("random_models"), state.iterations, task, cfg, device)?;
+        eprintln!("resuming {} after iteration {}", run.path.display(), state.iterations);
+    }
+    let mut buffer = ReplayBuffer::new(cfg.buffer_size, task.obs_dim() as i64, task.act_dim() as i64, device);
+    let mut metrics: MetricsWriter = run.metrics()?;
+    let mut eval_env = if cfg.eval_every > 0 { Some(GymEnv::for_task(task, config.run.param)?) } else { None };
+    let bar = crate::run::progress(cfg.e_total as u64, "redm");
+    bar.set_position(state.iterations as u64);
+    let start = Instant::now();
+    for k in state.iterations..cfg.e_total {
+        // Reproducible per iteration, also across a resume.
+        tch::manual_seed((config.run.seed as i64) * 1_000_003 + k as i64);
+        let (model, gen) = generate_candidate(task, cfg, &sac, device)?;
+        models.push(model);
+        random_models.push(new_candidate(task, cfg, device)?);
+        let stacked = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>())?;
+        let pol = optimize_policy(task, cfg, &mut sac, &mut buffer, &stacked, device)?;
+        let mut rec = record! {
+            "iteration" => k + 1, "models" => models.len(),
+            "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean,
+            "policy_reward_in_new_model" => gen.policy_reward_in_model, "gen_policy_loss" => gen.ppo.policy_loss, "gen_value_loss" => gen.ppo.value_loss,
+            "gen_approx_kl" => gen.ppo.approx_kl, "gen_seconds" => gen.seconds,
+            "model_return_mean" => mean(&pol.return_per_model), "model_return_min" => pol.return_per_model.iter().copied().fold(f64::INFINITY, f64::min),
+            "model_return_max" => pol.return_per_model.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            "critic_loss" => pol.critic_loss, "actor_loss" => pol.actor_loss, "alpha" => pol.alpha, "policy_seconds" => pol.seconds,
+        };
+        if let Some(env) = eval_env.as_mut().filter(|_| (k + 1) % cfg.eval_every == 0 || k + 1 == cfg.e_total) {
+            let mut actor = ContextActor::new(&sac, task, device);
+            let res = evaluate(env, &mut actor, config.eval.episodes, config.run.seed + 10_000)?;
+            let random_stack = GaussianEnsemble::stack(&random_models.iter().collect::<Vec<_>>())?;
+            rec.insert("real_return_mean".into(), res.mean.into());
+            rec.insert("real_return_std".into(), res.std.into());
+            rec.insert("min_model_error".into(), minimal_model_error(&stacked, &actor.transitions, task, device).into());
+            rec.insert("min_model_error_random".into(), minimal_model_error(&random_stack, &actor.transitions, task, device).into());
+            bar.set_message(format!("real return {:.1}", res.mean));
+        }
+        rec.insert("wall_s".into(), start.elapsed().as_secs_f64().into());
+        metrics.log("iteration", &rec)?;
+        metrics.log("model_returns", &record! {"iteration" => k + 1, "returns" => pol.return_per_model})?;
+        state.iterations = k + 1;
+        save_checkpoint(&run.path, &sac, &models, &random_models, &state)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(Trained { sac, models, run })
+}
+
+fn mean(xs: &[f64]) -> f64 {
+    xs.iter().sum::<f64>() / xs.len().max(1) as f64
+}
