@@ -36,7 +36,7 @@ pub struct EncoderConfig {
 
 impl Default for EncoderConfig {
     fn default() -> Self {
-        EncoderConfig { kind: EncoderKind::Transformer, context_len: 10, z_dim: 16, d_model: 64, heads: 4, layers: 1, gru_hidden: 128 }
+        EncoderConfig { kind: EncoderKind::Transformer, context_len: 10, z_dim: 16, d_model: 32, heads: 2, layers: 1, gru_hidden: 128 }
     }
 }
 

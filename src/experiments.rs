@@ -355,7 +355,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         let mut rel_series = vec![];
         for (i, &param) in p.paper_values.iter().enumerate() {
             let randoms: Vec<f64> = args.seeds.iter().map(|&s| eval_random(task, param, episodes, s + 20_000).map(|r| r.mean)).collect::<Result<_>>()?;
-            let expert_steps = if args.quick { 2_000 } else { match task { Task::InvertedPendulum => 30_000, _ => 50_000 } };
+            let expert_steps = if args.quick { 1_000 } else { match task { Task::InvertedPendulum => 30_000, _ => 50_000 } };
             let mut ecfg = config.clone();
             ecfg.run.task = task;
             if args.quick {

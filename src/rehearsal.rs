@@ -56,8 +56,8 @@ pub struct RedmConfig {
     pub lambda: f64,
     /// N: random-policy trajectories per state for r^e (Table 2: 50).
     pub planner_trajectories: i64,
-    /// Length of each planner trajectory (the paper does not give it; 10 keeps the planner, the
-    /// dominant cost, at ~6 GFLOP per PPO epoch for a 2x64 model).
+    /// Length of each planner trajectory (the paper does not give it; 5 keeps the planner, the
+    /// dominant cost, at ~3 GFLOP per PPO epoch for a 2x64 model).
     pub planner_horizon: i64,
     pub planner_gamma: f64,
     /// H: rollout horizon of generation and policy optimisation (Table 2: 20).
@@ -73,11 +73,12 @@ pub struct RedmConfig {
     /// A candidate predicts Δs in units of `delta_scale` x half the state-bound range per dimension.
     pub delta_scale: f64,
     /// Std of the rehearsal initial states per dimension (paper: N(0, I), i.e. 1; one value is
-    /// broadcast), clipped to the task's state bounds.
+    /// broadcast), clipped to the task's state bounds and resampled where terminal.
     pub init_scale: Vec<f64>,
     /// Trajectories per PPO epoch of model generation.
     pub generation_rollouts: i64,
-    /// Policy samples per state for the r^c estimate.
+    /// Policy samples per state for the r^c estimate (1 is already unbiased; PPO averages over
+    /// thousands of states per epoch).
     pub rc_samples: i64,
     /// Trajectories per policy-optimisation epoch (spread evenly over the candidates).
     pub policy_rollouts: i64,
@@ -98,7 +99,7 @@ impl Default for RedmConfig {
         RedmConfig {
             lambda: 0.2,
             planner_trajectories: 50,
-            planner_horizon: 10,
+            planner_horizon: 5,
             planner_gamma: 0.99,
             horizon: 20,
             e_model: 200,
@@ -108,7 +109,7 @@ impl Default for RedmConfig {
             delta_scale: 0.1,
             init_scale: vec![1.0],
             generation_rollouts: 64,
-            rc_samples: 4,
+            rc_samples: 1,
             policy_rollouts: 128,
             sac_updates_per_epoch: 100,
             buffer_size: 200_000,
@@ -155,11 +156,22 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
     Ok(m)
 }
 
-/// Rehearsal initial states: N(0, diag(init_scale²)) clipped to the state bounds.
+/// Rehearsal initial states: N(0, diag(init_scale²)) clipped to the state bounds, conditioned on
+/// not being terminal (the terminal function is task knowledge: an episode cannot start in a
+/// terminal state, and rollouts from one would end before the policy acts).
 pub fn initial_states(task: Task, cfg: &RedmConfig, n: i64, device: Device) -> Tensor {
     let scale = if cfg.init_scale.len() == 1 { vec![cfg.init_scale[0] as f32; task.obs_dim()] } else { cfg.init_scale.iter().map(|&v| v as f32).collect() };
-    let s = task.initial_states(n, device) * Tensor::from_slice(&scale).to_device(device);
-    task.clip_to_bounds(&s)
+    let scale = Tensor::from_slice(&scale).to_device(device);
+    let draw = || task.clip_to_bounds(&(task.initial_states(n, device) * &scale));
+    let mut s = draw();
+    for _ in 0..50 {
+        let bad = task.terminal(&s);
+        if !bool::try_from(bad.any()).unwrap_or(false) {
+            break;
+        }
+        s = s.where_self(&bad.logical_not().unsqueeze(-1), &draw());
+    }
+    s
 }
 
 /// Per-trajectory context windows of the policy: the last K transitions (s, a, s' - s).
@@ -602,4 +614,43 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
 
 fn mean(xs: &[f64]) -> f64 {
     xs.iter().sum::<f64>() / xs.len().max(1) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rehearsal_initial_states_are_in_bounds_and_not_terminal() {
+        let cfg = RedmConfig::default();
+        for task in [Task::InvertedPendulum, Task::MountainCar, Task::Acrobot, Task::Hopper] {
+            let s = initial_states(task, &cfg, 4096, Device::Cpu);
+            assert!(!bool::try_from(task.terminal(&s).any()).unwrap(), "{task}");
+            assert!(bool::try_from(task.clip_to_bounds(&s).eq_tensor(&s).all()).unwrap(), "{task}");
+        }
+    }
+
+    #[test]
+    fn candidates_predict_in_units_of_the_state_bounds() {
+        let cfg = RedmConfig::default();
+        let m = new_candidate(Task::MountainCar, &cfg, Device::Cpu).unwrap();
+        let scale: Vec<f32> = Vec::try_from(m.delta_scale()).unwrap();
+        // half-ranges 0.9 and 0.07 times delta_scale 0.1
+        assert!((scale[0] - 0.09).abs() < 1e-6 && (scale[1] - 0.007).abs() < 1e-6, "{scale:?}");
+    }
+
+    #[test]
+    fn windows_keep_the_last_k_transitions() {
+        let mut w = Windows::new(2, 3, 1, Device::Cpu);
+        for i in 1..=4 {
+            w.push(&Tensor::full([2, 1], i as f64, (Kind::Float, Device::Cpu)));
+        }
+        let v: Vec<f32> = Vec::try_from(w.window.get(0).view([-1])).unwrap();
+        assert_eq!(v, [2.0, 3.0, 4.0]);
+        assert!(bool::try_from(w.valid.all()).unwrap());
+        let mut w = Windows::new(1, 3, 1, Device::Cpu);
+        w.push(&Tensor::ones([1, 1], (Kind::Float, Device::Cpu)));
+        let valid: Vec<bool> = Vec::try_from(w.valid.view([-1])).unwrap();
+        assert_eq!(valid, [false, false, true]);
+    }
 }

@@ -1,0 +1,73 @@
+//! ReDM end to end through the binary on tiny settings: training writes per-iteration metrics and
+//! checkpoints, `--resume` continues a run, and the quick zero-data experiment produces its table
+//! and figures. These check the pipeline, not the score (scores come from `redm experiment`).
+
+use std::path::Path;
+use std::process::Command;
+
+fn redm(args: &[&str], cwd: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_redm")).args(args).current_dir(cwd).output().unwrap()
+}
+
+fn text(o: &std::process::Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+const TINY: &[&str] = &[
+    "--set", "redm.e_model=2", "--set", "redm.e_policy=2", "--set", "redm.sac_updates_per_epoch=10",
+    "--set", "redm.generation_rollouts=8", "--set", "redm.planner_trajectories=4", "--set", "redm.policy_rollouts=16",
+    "--set", "eval.episodes=1", "--set", "sac.batch_size=32", "--quiet",
+];
+
+#[test]
+fn train_writes_iterations_and_resumes() {
+    let d = tempfile::tempdir().unwrap();
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--seed", "1", "--set", "redm.e_total=1"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let runs: Vec<_> = std::fs::read_dir(d.path().join("runs/inverted-pendulum/redm")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(runs.len(), 1);
+    let run = &runs[0];
+    for f in ["config.toml", "iteration.csv", "metrics.jsonl", "checkpoints/policy.safetensors", "checkpoints/state.json", "checkpoints/models/model_000.safetensors"] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    let csv = std::fs::read_to_string(run.join("iteration.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    for col in ["rc_mean", "re_mean", "model_return_mean", "critic_loss", "real_return_mean", "min_model_error", "min_model_error_random"] {
+        assert!(header.contains(&col), "{col} not logged: {header:?}");
+    }
+    assert_eq!(csv.lines().count(), 2);
+
+    // Resume with one more iteration: the history is kept and extended.
+    let mut args = vec!["train", "--resume", run.to_str().unwrap(), "--set", "redm.e_total=2"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let csv = std::fs::read_to_string(run.join("iteration.csv")).unwrap();
+    let iterations: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(iterations, ["1", "2"]);
+    assert!(run.join("checkpoints/models/model_001.safetensors").exists());
+
+    // A corrupt checkpoint is refused with its name, never restarted from scratch.
+    std::fs::write(run.join("checkpoints/policy.safetensors"), b"not a checkpoint").unwrap();
+    let mut args = vec!["train", "--resume", run.to_str().unwrap(), "--set", "redm.e_total=3"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(!o.status.success());
+    assert!(text(&o).contains("policy.safetensors"), "{}", text(&o));
+}
+
+#[test]
+fn quick_zero_data_experiment_writes_table_and_figures() {
+    let d = tempfile::tempdir().unwrap();
+    let o = redm(&["experiment", "zero-data", "--task", "inverted-pendulum", "--quick", "--quiet"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let exp: Vec<_> = std::fs::read_dir(d.path().join("runs/inverted-pendulum/experiment-zero-data")).unwrap().map(|e| e.unwrap().path()).collect();
+    let exp = &exp[0];
+    let csv = std::fs::read_to_string(exp.join("zero_data.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 5, "{csv}");
+    for f in ["summary.md", "plots/figure1_relative_performance.png", "plots/figure2_min_model_error.png", "plots/figure11_learning_curves.png"] {
+        assert!(exp.join(f).exists(), "{f} missing");
+    }
+}
