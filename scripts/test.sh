@@ -6,4 +6,5 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
 source scripts/env.sh
-cargo test --release "$@"
+# One test thread: tch has one global RNG, and seeded learning tests must not share it.
+cargo test --release "$@" -- --test-threads=1
