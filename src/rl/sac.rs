@@ -198,6 +198,11 @@ impl Sac {
 
         if self.updates % self.cfg.policy_delay == 0 {
             let x = x.detach();
+            // The actor's loss needs dQ/da only: no gradients for the critics' weights.
+            let critic_params = self.critic_vs.trainable_variables();
+            for p in &critic_params {
+                let _ = p.set_requires_grad(false);
+            }
             for _ in 0..self.cfg.policy_delay {
                 let alpha = self.log_alpha.exp().detach();
                 let pi = self.actor.sample(&x);
@@ -212,6 +217,9 @@ impl Sac {
                     let alpha_loss = (-self.log_alpha.exp() * (log_prob + self.target_entropy)).mean(Kind::Float);
                     self.alpha_opt.backward_step(&alpha_loss);
                 }
+            }
+            for p in &critic_params {
+                let _ = p.set_requires_grad(true);
             }
         }
         polyak_update(&self.target_vs, &self.critic_vs, self.cfg.tau);
