@@ -173,34 +173,23 @@ pub fn gaussian_log_prob(x: &Tensor, mean: &Tensor, log_std: &Tensor) -> Tensor 
     -0.5 * z.square() - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()
 }
 
-/// Twin Q critics Q1, Q2 on concat(input, action), fused into one two-member ensemble MLP
-/// (`q.layers.i.weight` is `[2, in, out]`; member 0 is Q1) so both critics run in one batched
-/// matmul per layer. Each member is initialised like PyTorch's `nn.Linear`.
+/// Twin Q critics Q1, Q2 (`q1.layers.*`, `q2.layers.*`) on concat(input, action).
 #[derive(Debug)]
 pub struct TwinQ {
-    layers: Vec<EnsembleLinear>,
+    pub q1: Mlp,
+    pub q2: Mlp,
 }
 
 impl TwinQ {
     pub fn new(p: nn::Path, input: i64, act_dim: i64, hidden: &[i64]) -> TwinQ {
-        let p = p / "q" / "layers";
-        let mut dims = vec![input + act_dim];
-        dims.extend_from_slice(hidden);
-        dims.push(1);
-        TwinQ { layers: (0..dims.len() - 1).map(|i| EnsembleLinear::linear_default(&p / i, 2, dims[i], dims[i + 1])).collect() }
+        let mk = |name: &str| Mlp::new(&p / name, input + act_dim, hidden, 1, Activation::Relu, LinearInit::Default, LinearInit::Default);
+        TwinQ { q1: mk("q1"), q2: mk("q2") }
     }
 
     /// Both critics' values, each [B].
     pub fn forward(&self, x: &Tensor, action: &Tensor) -> (Tensor, Tensor) {
-        let mut h = Tensor::cat(&[x, action], -1);
-        for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward(&h);
-            if i + 1 < self.layers.len() {
-                h = h.relu();
-            }
-        }
-        let q = h.squeeze_dim(-1);
-        (q.get(0), q.get(1))
+        let xa = Tensor::cat(&[x, action], -1);
+        (self.q1.forward(&xa).squeeze_dim(-1), self.q2.forward(&xa).squeeze_dim(-1))
     }
 }
 
@@ -223,14 +212,6 @@ impl EnsembleLinear {
         });
         let bias = p.var("bias", &[members, 1, output], Init::Const(0.0));
         EnsembleLinear { weight, bias }
-    }
-
-    /// Each member initialised like PyTorch's `nn.Linear`: weights and bias uniform in
-    /// ±1/sqrt(in).
-    pub fn linear_default(p: nn::Path, members: i64, input: i64, output: i64) -> EnsembleLinear {
-        let bound = 1.0 / (input as f64).sqrt();
-        let init = Init::Uniform { lo: -bound, up: bound };
-        EnsembleLinear { weight: p.var("weight", &[members, input, output], init), bias: p.var("bias", &[members, 1, output], init) }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
@@ -346,10 +327,10 @@ mod tests {
         let _a = TwinQ::new(src.root(), 3, 1, &[4]);
         let _b = TwinQ::new(tgt.root(), 3, 1, &[4]);
         tgt.copy(&src).unwrap();
-        let before = tgt.variables()["q.layers.0.weight"].copy();
-        tch::no_grad(|| { let _ = src.variables()["q.layers.0.weight"].shallow_clone().fill_(1.0); });
+        let before = tgt.variables()["q1.layers.0.weight"].copy();
+        tch::no_grad(|| { let _ = src.variables()["q1.layers.0.weight"].shallow_clone().fill_(1.0); });
         polyak_update(&tgt, &src, 0.25);
         let expected = &before * 0.75 + 0.25;
-        assert!(bool::try_from(tgt.variables()["q.layers.0.weight"].allclose(&expected, 1e-6, 1e-6, false)).unwrap());
+        assert!(bool::try_from(tgt.variables()["q1.layers.0.weight"].allclose(&expected, 1e-6, 1e-6, false)).unwrap());
     }
 }
