@@ -85,12 +85,13 @@ impl Block {
 
     /// Pre-LN block; `allowed` is the boolean attention mask [N, 1, L, L].
     fn forward(&self, x: &Tensor, allowed: &Tensor) -> Tensor {
-        let (n, l, d) = x.size3().expect("[N, L, d]");
+        // The batch size stays symbolic (-1) so a traced TorchScript export works for any batch.
+        let (_, l, d) = x.size3().expect("[N, L, d]");
         let hd = d / self.heads;
-        let qkv = self.qkv.forward(&self.ln1.forward(x)).view([n, l, 3, self.heads, hd]).permute([2, 0, 3, 1, 4]);
+        let qkv = self.qkv.forward(&self.ln1.forward(x)).view([-1, l, 3, self.heads, hd]).permute([2, 0, 3, 1, 4]);
         let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
         let att = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(allowed), 0.0, false, None, false);
-        let x = x + self.proj.forward(&att.transpose(1, 2).reshape([n, l, d]));
+        let x = x + self.proj.forward(&att.transpose(1, 2).reshape([-1, l, d]));
         let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)).gelu("none"));
         x + h
     }
@@ -122,11 +123,14 @@ impl TransformerEncoder {
     }
 
     pub fn forward(&self, window: &Tensor, valid: &Tensor) -> Tensor {
-        let (n, k, _) = window.size3().expect("window must be [N, K, f]");
-        let tokens = Tensor::cat(&[self.embed.forward(window), self.readout.expand([n, 1, -1], false)], 1) + &self.pos_emb;
+        let (_, k, _) = window.size3().expect("window must be [N, K, f]");
+        let embedded = self.embed.forward(window);
+        // Broadcasting (not sizes read here) gives the batch dimension, so tracing keeps it symbolic.
+        let readout = embedded.narrow(1, 0, 1).zeros_like() + &self.readout;
+        let tokens = Tensor::cat(&[embedded, readout], 1) + &self.pos_emb;
         let l = k + 1;
         let dev = window.device();
-        let key_valid = Tensor::cat(&[valid.shallow_clone(), Tensor::ones([n, 1], (Kind::Bool, dev))], 1);
+        let key_valid = Tensor::cat(&[valid.shallow_clone(), valid.narrow(1, 0, 1).ones_like()], 1);
         // Causal (slot i sees slots j <= i, i.e. earlier transitions) and padding (no invalid keys).
         // The diagonal stays allowed so padded query slots have a finite softmax; valid slots and
         // the readout never attend to them.
@@ -170,8 +174,8 @@ impl GruEncoder {
     }
 
     pub fn forward(&self, window: &Tensor, valid: &Tensor) -> Tensor {
-        let (n, k, _) = window.size3().expect("window must be [N, K, f]");
-        let mut h = Tensor::zeros([n, self.hidden], (Kind::Float, window.device()));
+        let (_, k, _) = window.size3().expect("window must be [N, K, f]");
+        let mut h = window.select(1, 0).narrow(-1, 0, 1).zeros_like().repeat([1, self.hidden]);
         for i in 0..k {
             let next = window.select(1, i).gru_cell(&h, &self.w_ih, &self.w_hh, Some(&self.b_ih), Some(&self.b_hh));
             h = next.where_self(&valid.select(1, i).unsqueeze(1), &h);

@@ -279,11 +279,21 @@ fn real_main(cli: Cli) -> Result<()> {
                 None => (RunDir::create(&config, if config.redm.ablation == redm::rehearsal::Ablation::None { "redm".to_string() } else { format!("redm-{}", serde_json::to_value(config.redm.ablation)?.as_str().unwrap_or("ablation")) }.as_str())?, false),
             };
             let t0 = std::time::Instant::now();
-            let trained = redm::rehearsal::train(&config, dir, resuming, device)?;
-            println!("trained {} candidate models in {:.0} s; run directory {}", trained.models.len(), t0.elapsed().as_secs_f64(), trained.run.path.display());
+            let mut trained = redm::rehearsal::train(&config, dir, resuming, device)?;
+            redm::export::export_policy(&mut trained.sac, config.run.task, &trained.run.path.join("export"))?;
+            println!("trained {} candidate models in {:.0} s; run directory {} (TorchScript policy in export/)", trained.models.len(), t0.elapsed().as_secs_f64(), trained.run.path.display());
             Ok(())
         }
-        Command::Export { .. } => not_yet("TorchScript export", 6),
+        Command::Export { run_dir } => {
+            // The run's own config decides the architecture; its checkpoint the weights.
+            let cfg = Config::load(Some(&run_dir.join("config.toml")), &ov)?;
+            let mut sac = redm::rehearsal::new_policy(&cfg, device)?;
+            sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
+            let out = run_dir.join("export");
+            redm::export::export_policy(&mut sac, cfg.run.task, &out)?;
+            println!("wrote {} and {}", out.join("policy.pt").display(), out.join("policy.json").display());
+            Ok(())
+        }
         Command::Finetune { .. } => not_yet("online fine-tuning", 6),
         Command::Collect { .. } => not_yet("dataset collection", 5),
         Command::Experiment { name, seeds, steps, eval_every, quick, .. } => {

@@ -49,6 +49,41 @@ fn train_writes_iterations_and_resumes() {
     assert_eq!(iterations, ["1", "2"]);
     assert!(run.join("checkpoints/models/model_001.safetensors").exists());
 
+    // Export, then the same observations and contexts give the same actions (1e-5) from the Rust
+    // policy and from the TorchScript module loaded by a separate Python process.
+    let o = redm(&["export", run.to_str().unwrap(), "--quiet"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(run.join("export/policy.pt").exists() && run.join("export/policy.json").exists());
+    let cfg = redm::config::Config::load(Some(&run.join("config.toml")), &[]).unwrap();
+    let mut sac = redm::rehearsal::new_policy(&cfg, tch::Device::Cpu).unwrap();
+    sac.load(&run.join("checkpoints/policy.safetensors")).unwrap();
+    tch::manual_seed(7);
+    let (b, k, f) = (5i64, sac.context_len, 9i64);
+    let obs = tch::Tensor::randn([b, 4], (tch::Kind::Float, tch::Device::Cpu));
+    let window = tch::Tensor::randn([b, k, f], (tch::Kind::Float, tch::Device::Cpu));
+    let valid_f = tch::Tensor::rand([b, k], (tch::Kind::Float, tch::Device::Cpu)).gt(0.4).to_kind(tch::Kind::Float);
+    let window = &window * valid_f.unsqueeze(-1);
+    let rust: Vec<f32> = Vec::try_from(sac.act(&obs, Some((&window, &valid_f.gt(0.5))), true).view([-1])).unwrap();
+    let nested = |t: &tch::Tensor| -> serde_json::Value {
+        let dims = t.size();
+        let v: Vec<f32> = Vec::try_from(t.reshape([-1])).unwrap();
+        match dims.len() {
+            2 => serde_json::json!(v.chunks(dims[1] as usize).map(|c| c.to_vec()).collect::<Vec<_>>()),
+            _ => serde_json::json!(v.chunks((dims[1] * dims[2]) as usize).map(|c| c.chunks(dims[2] as usize).map(|r| r.to_vec()).collect::<Vec<_>>()).collect::<Vec<_>>()),
+        }
+    };
+    let inputs = serde_json::json!({"obs": nested(&obs), "window": nested(&window), "valid": nested(&valid_f)});
+    std::fs::write(d.path().join("in.json"), inputs.to_string()).unwrap();
+    let python = redm::gym::venv_python().unwrap();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/redm_policy.py");
+    let out = Command::new(python).args([script, run.join("export").to_str().unwrap(), "in.json", "out.json"]).current_dir(d.path()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let py: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.path().join("out.json")).unwrap()).unwrap();
+    let py_actions: Vec<f64> = py["output"].as_array().unwrap().iter().map(|row| row[0].as_f64().unwrap()).collect();
+    for (r, p) in rust.iter().zip(&py_actions) {
+        assert!((*r as f64 - p).abs() < 1e-5, "rust {r} python {p}");
+    }
+
     // A corrupt checkpoint is refused with its name, never restarted from scratch.
     std::fs::write(run.join("checkpoints/policy.safetensors"), b"not a checkpoint").unwrap();
     let mut args = vec!["train", "--resume", run.to_str().unwrap(), "--set", "redm.e_total=3"];

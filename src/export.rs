@@ -1,0 +1,71 @@
+//! Policies that leave redm: the adaptive policy (context encoder + actor) as a traced
+//! TorchScript module, `export/policy.pt`, described by `export/policy.json`.
+//!
+//! The module's `forward(obs [B, o], window [B, K, 2o + a], valid [B, K] float 0/1)` returns one
+//! `[B, 3a]` tensor `[action | mean | log_std]`: the deterministic action in the env's bounds, and
+//! the pre-tanh Gaussian's mean and log-std for analysis. The window holds the last K transitions
+//! (s, a, s' - s) before acting, oldest first, right-aligned; empty slots are zeros with valid 0.
+//! Traced TorchScript holds the weights as constants and freezes K and the layout.
+
+use crate::rl::sac::Sac;
+use crate::tasks::Task;
+use anyhow::{Context, Result};
+use std::path::Path;
+use tch::{CModule, Kind, Tensor};
+
+/// Writes `policy.pt` and `policy.json` into `dir`.
+pub fn export_policy(sac: &mut Sac, task: Task, dir: &Path) -> Result<()> {
+    // Tracing stores weights as constants, which must not require grad.
+    sac.actor_vs.freeze();
+    sac.critic_vs.freeze();
+    let traced = trace(sac, task, dir);
+    sac.actor_vs.unfreeze();
+    sac.critic_vs.unfreeze();
+    traced
+}
+
+fn trace(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    let k = sac.context_len.max(1);
+    let f = 2 * o + a;
+    let device = sac.actor_vs.device();
+    let inputs = [
+        Tensor::zeros([1, o], (Kind::Float, device)),
+        Tensor::zeros([1, k, f], (Kind::Float, device)),
+        Tensor::zeros([1, k], (Kind::Float, device)),
+    ];
+    let module = tch::no_grad(|| {
+        CModule::create_by_tracing("RedmPolicy", "forward", &inputs, &mut |x: &[Tensor]| {
+            let valid = x[2].gt(0.5);
+            let z = sac.context(Some((&x[1], &valid)).filter(|_| sac.context_len > 0));
+            let input = match z {
+                Some(z) => Tensor::cat(&[&x[0], &z], -1),
+                None => x[0].shallow_clone(),
+            };
+            let (mean, log_std) = sac.actor.dist(&input);
+            // TorchScript methods exported by tch return one tensor: [action | mean | log_std].
+            vec![Tensor::cat(&[sac.actor.act_deterministic(&input), mean, log_std], -1)]
+        })
+    })
+    .context("tracing the policy")?;
+    let path = dir.join("policy.pt");
+    module.save(&path).with_context(|| format!("writing {}", path.display()))?;
+    let json = serde_json::json!({
+        "format": "redm TorchScript policy v1",
+        "redm_version": env!("CARGO_PKG_VERSION"),
+        "task": task.name(),
+        "env_id": task.gym_id(),
+        "inputs": {
+            "obs": {"shape": ["B", o], "meaning": "raw observation, no normalisation"},
+            "window": {"shape": ["B", k, f], "meaning": "last K transitions before acting, oldest first, right-aligned: [s, a, s' - s]; zeros where empty"},
+            "valid": {"shape": ["B", k], "meaning": "1.0 where the window slot holds a transition, 0.0 where empty"},
+        },
+        "output": {"shape": ["B", 3 * a], "layout": {
+            "action": [0, a], "mean": [a, 2 * a], "log_std": [2 * a, 3 * a]},
+            "meaning": "columns [0, a): deterministic action bound * tanh(mean) in the env's bounds; [a, 2a): mean and [2a, 3a): log-std of the pre-tanh Gaussian"},
+        "context_len": sac.context_len,
+        "action_bound": task.action_bound(),
+    });
+    crate::run::write_json(&dir.join("policy.json"), &json)
+}
