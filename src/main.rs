@@ -231,14 +231,30 @@ fn real_main(cli: Cli) -> Result<()> {
             let task = config.run.task;
             let param = config.run.param.unwrap_or(task.param().default);
             let mut rng = run::seed_everything(config.run.seed);
-            let mut policy = match config.eval.policy.as_str() {
-                "random" => Policy::Random { act_dim: task.act_dim(), bound: task.action_bound(), rng: rand::SeedableRng::seed_from_u64(rand::Rng::random(&mut rng)) },
-                other => return not_yet(&format!("evaluating policy `{other}`"), 6),
+            // `random`, an exported `policy.pt`, or a run directory with a checkpoint.
+            let spec = config.eval.policy.clone();
+            let path = PathBuf::from(&spec);
+            let sac_holder;
+            let mut policy: Box<dyn redm::eval::Actor> = if spec == "random" {
+                Box::new(Policy::Random { act_dim: task.act_dim(), bound: task.action_bound(), rng: rand::SeedableRng::seed_from_u64(rand::Rng::random(&mut rng)) })
+            } else if path.extension().is_some_and(|e| e == "pt") {
+                Box::new(redm::rehearsal::ContextActor::from_torchscript(&path, task, device)?)
+            } else if path.join("checkpoints").join("policy.safetensors").exists() {
+                let cfg = Config::load(Some(&path.join("config.toml")), &[])?;
+                if cfg.run.task != task {
+                    bail!("{}: the run trained {}, not {task}", path.display(), cfg.run.task);
+                }
+                let mut sac = redm::rehearsal::new_policy(&cfg, device)?;
+                sac.load(&path.join("checkpoints").join("policy.safetensors"))?;
+                sac_holder = sac;
+                Box::new(redm::rehearsal::ContextActor::new(&sac_holder, task, device))
+            } else {
+                bail!("--policy {spec}: expected `random`, a policy.pt written by `redm export`, or a run directory with checkpoints/policy.safetensors");
             };
             // Build the env before creating the run dir: a missing venv must not leave an empty run.
             let mut env = GymEnv::for_task(task, Some(param))?;
             let dir = RunDir::create(&config, "eval")?;
-            let res = evaluate(&mut env, &mut policy, config.eval.episodes, config.run.seed)?;
+            let res = evaluate(&mut env, policy.as_mut(), config.eval.episodes, config.run.seed)?;
             println!(
                 "{} {}={} policy={}: return {:.2} ± {:.2} over {} episodes (seed {})",
                 task,

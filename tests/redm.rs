@@ -84,6 +84,17 @@ fn train_writes_iterations_and_resumes() {
         assert!((*r as f64 - p).abs() < 1e-5, "rust {r} python {p}");
     }
 
+    // `redm eval` runs the exported module and the checkpoint alike: same seeds, same returns.
+    let mut returns = Vec::new();
+    for policy in [run.join("export/policy.pt"), run.clone()] {
+        let out = d.path().join("eval.json");
+        let o = redm(&["eval", "--task", "inverted-pendulum", "--policy", policy.to_str().unwrap(), "--episodes", "2", "--seed", "5", "--quiet", "--out", out.to_str().unwrap()], d.path());
+        assert!(o.status.success(), "{}", text(&o));
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        returns.push(json["result"]["returns"].clone());
+    }
+    assert_eq!(returns[0], returns[1]);
+
     // A corrupt checkpoint is refused with its name, never restarted from scratch.
     std::fs::write(run.join("checkpoints/policy.safetensors"), b"not a checkpoint").unwrap();
     let mut args = vec!["train", "--resume", run.to_str().unwrap(), "--set", "redm.e_total=3"];
