@@ -9,7 +9,7 @@
 use serde::{Deserialize, Serialize};
 use crate::nn::{linear, LinearInit};
 use tch::nn::{self, Module};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -56,6 +56,28 @@ pub fn segment_windows(features: &Tensor, k: i64) -> (Tensor, Tensor) {
     let slot = Tensor::arange(k, (Kind::Int64, features.device())).view([1, k]);
     let valid = slot.ge_tensor(&(-steps + k)).unsqueeze(0).expand([b, t, k], false).reshape([b * t, k]);
     (windows, valid)
+}
+
+/// Rolling per-trajectory windows of the last K transitions (s, a, s' - s), right-aligned, as the
+/// policy sees them while acting (rehearsal rollouts and real environments alike).
+pub struct ContextWindow {
+    pub window: Tensor,
+    pub valid: Tensor,
+}
+
+impl ContextWindow {
+    /// `n` empty windows of `k` slots (at least one).
+    pub fn new(n: i64, k: i64, feature_dim: i64, device: Device) -> ContextWindow {
+        ContextWindow { window: Tensor::zeros([n, k.max(1), feature_dim], (Kind::Float, device)), valid: Tensor::zeros([n, k.max(1)], (Kind::Bool, device)) }
+    }
+
+    /// Appends one transition per trajectory (the oldest drops out).
+    pub fn push(&mut self, feat: &Tensor) {
+        let k = self.window.size()[1];
+        self.window = Tensor::cat(&[self.window.narrow(1, 1, k - 1), feat.unsqueeze(1)], 1);
+        let ones = Tensor::ones([feat.size()[0], 1], (Kind::Bool, feat.device()));
+        self.valid = Tensor::cat(&[self.valid.narrow(1, 1, k - 1), ones], 1);
+    }
 }
 
 #[derive(Debug)]

@@ -3,8 +3,8 @@
 //! (`runs/<task>/experiment-<name>/<UTC time>_s<first seed>/`), one sub-directory per seed.
 
 use crate::config::{Config, Override};
-use crate::eval::{evaluate, Actor, EvalResult, Policy};
-use crate::rehearsal::{self, Ablation, ContextActor};
+use crate::eval::{evaluate, Actor, ContextActor, EvalResult, Policy};
+use crate::rehearsal::{self, Ablation};
 use crate::dynamics::GaussianEnsemble;
 use crate::gym::{Env, GymEnv};
 use crate::rl::{ppo, sac, OnlineReport, OnlineSpec};

@@ -38,7 +38,7 @@ fn trace(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
     let module = tch::no_grad(|| {
         CModule::create_by_tracing("RedmPolicy", "forward", &inputs, &mut |x: &[Tensor]| {
             let valid = x[2].gt(0.5);
-            let z = sac.context(Some((&x[1], &valid)).filter(|_| sac.context_len > 0));
+            let z = sac.context(Some((&x[1], &valid)));
             let input = match z {
                 Some(z) => Tensor::cat(&[&x[0], &z], -1),
                 None => x[0].shallow_clone(),

@@ -238,7 +238,7 @@ fn real_main(cli: Cli) -> Result<()> {
             let mut policy: Box<dyn redm::eval::Actor> = if spec == "random" {
                 Box::new(Policy::Random { act_dim: task.act_dim(), bound: task.action_bound(), rng: rand::SeedableRng::seed_from_u64(rand::Rng::random(&mut rng)) })
             } else if path.extension().is_some_and(|e| e == "pt") {
-                Box::new(redm::rehearsal::ContextActor::from_torchscript(&path, task, device)?)
+                Box::new(redm::eval::ContextActor::from_torchscript(&path, task, device)?)
             } else if path.join("checkpoints").join("policy.safetensors").exists() {
                 let cfg = Config::load(Some(&path.join("config.toml")), &[])?;
                 if cfg.run.task != task {
@@ -247,7 +247,7 @@ fn real_main(cli: Cli) -> Result<()> {
                 let mut sac = redm::rehearsal::new_policy(&cfg, device)?;
                 sac.load(&path.join("checkpoints").join("policy.safetensors"))?;
                 sac_holder = sac;
-                Box::new(redm::rehearsal::ContextActor::new(&sac_holder, task, device))
+                Box::new(redm::eval::ContextActor::new(&sac_holder, task, device))
             } else {
                 bail!("--policy {spec}: expected `random`, a policy.pt written by `redm export`, or a run directory with checkpoints/policy.safetensors");
             };

@@ -18,8 +18,8 @@
 use crate::checkpoint::write_atomic;
 use crate::config::Config;
 use crate::dynamics::{DynamicsConfig, GaussianEnsemble};
-use crate::encoder::transition_features;
-use crate::eval::{evaluate, Actor};
+use crate::encoder::{transition_features, ContextWindow};
+use crate::eval::{evaluate, ContextActor};
 use crate::gym::GymEnv;
 use crate::nn::{gaussian_log_prob, Mlp};
 use crate::record;
@@ -175,34 +175,6 @@ pub fn initial_states(task: Task, cfg: &RedmConfig, n: i64, device: Device) -> T
     s
 }
 
-/// Per-trajectory context windows of the policy: the last K transitions (s, a, s' - s).
-struct Windows {
-    window: Tensor,
-    valid: Tensor,
-}
-
-impl Windows {
-    fn new(n: i64, k: i64, feature_dim: i64, device: Device) -> Windows {
-        Windows { window: Tensor::zeros([n, k.max(1), feature_dim], (Kind::Float, device)), valid: Tensor::zeros([n, k.max(1)], (Kind::Bool, device)) }
-    }
-
-    /// Appends one transition per trajectory (the oldest drops out).
-    fn push(&mut self, feat: &Tensor) {
-        let k = self.window.size()[1];
-        self.window = Tensor::cat(&[self.window.narrow(1, 1, k - 1), feat.unsqueeze(1)], 1);
-        let ones = Tensor::ones([feat.size()[0], 1], (Kind::Bool, feat.device()));
-        self.valid = Tensor::cat(&[self.valid.narrow(1, 1, k - 1), ones], 1);
-    }
-}
-
-fn policy_action(sac: &Sac, s: &Tensor, w: (&Tensor, &Tensor), deterministic: bool) -> Tensor {
-    if sac.context_len > 0 {
-        sac.act(s, Some(w), deterministic)
-    } else {
-        sac.act(s, None, deterministic)
-    }
-}
-
 /// One batch of H-step rollouts of the meta-policy in candidate models; time-major lists of
 /// `[B, ·]` tensors. Trajectory b runs in member `b / per_model` of the (stacked) models.
 struct Rollout {
@@ -230,12 +202,12 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, sac: &Sac, task: Task, hor
         let n = m * per_model;
         let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
         let mut s = s0.shallow_clone();
-        let mut win = Windows::new(n, sac.context_len, 2 * o + a, device);
+        let mut win = ContextWindow::new(n, sac.context_len, 2 * o + a, device);
         let mut alive = Tensor::ones([n], (Kind::Float, device));
         let scale = models.delta_scale();
         let mut r = Rollout { obs: vec![], act: vec![], next_obs: vec![], y: vec![], model_log_prob: vec![], reward: vec![], terminal: vec![], alive: vec![], windows_after: vec![], final_action: Tensor::new() };
         for _ in 0..horizon {
-            let act = policy_action(sac, &s, (&win.window, &win.valid), false);
+            let act = sac.act(&s, Some((&win.window, &win.valid)), false);
             let (mean, logvar) = models.forward(&s.view([m, per_model, o]), &act.view([m, per_model, a]));
             let log_std = &logvar * 0.5;
             let y = &mean + log_std.exp() * mean.randn_like();
@@ -256,7 +228,7 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, sac: &Sac, task: Task, hor
             alive = &alive * (1.0 - term.to_kind(Kind::Float));
             s = s_next;
         }
-        r.final_action = policy_action(sac, &s, (&win.window, &win.valid), false);
+        r.final_action = sac.act(&s, Some((&win.window, &win.valid)), false);
         r
     })
 }
@@ -283,7 +255,7 @@ fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, task: Task, cf
         let window = Tensor::stack(&wins, 0).view([h * n, kw, f]).repeat_interleave_self_int(c, 0, None);
         let valid = Tensor::stack(&vals, 0).view([h * n, kw]).repeat_interleave_self_int(c, 0, None);
         let s1 = next.repeat_interleave_self_int(c, 0, None);
-        let a1 = policy_action(sac, &s1, (&window, &valid), false);
+        let a1 = sac.act(&s1, Some((&window, &valid)), false);
         let (s2, _) = model.sample(&s1, &a1, false);
         let s2 = task.clip_to_bounds(&s2.select(0, 0));
         let rc = task.reward(&s1, &a1, &s2).view([h * n, c]).mean_dim(1, false, Kind::Float) * &live;
@@ -441,87 +413,6 @@ pub fn returns_in_models(models: &GaussianEnsemble, sac: &Sac, task: Task, start
     let r = rollout(models, n, sac, task, steps, &starts.repeat([m, 1]));
     let total = (Tensor::stack(&r.reward, 1) * Tensor::stack(&r.alive, 1)).sum_dim_intlist(1, false, Kind::Float);
     Vec::try_from(total.view([m, n]).mean_dim(1, false, Kind::Float).to_kind(Kind::Double)).unwrap_or_default()
-}
-
-/// What computes the adaptive policy's action: redm's own networks, or an exported TorchScript
-/// module (`export/policy.pt`, see [`crate::export`]).
-pub enum PolicyBackend<'a> {
-    Sac(&'a Sac),
-    TorchScript { module: tch::CModule, context_len: i64, act_dim: i64 },
-}
-
-impl PolicyBackend<'_> {
-    fn context_len(&self) -> i64 {
-        match self {
-            PolicyBackend::Sac(s) => s.context_len,
-            PolicyBackend::TorchScript { context_len, .. } => *context_len,
-        }
-    }
-}
-
-/// The adaptive policy acting in a real environment: it keeps the rolling window of the last K
-/// transitions it has seen (the run-time context c_t of Eq. 1) and records them.
-pub struct ContextActor<'a> {
-    pub backend: PolicyBackend<'a>,
-    pub device: Device,
-    /// Only for the Sac backend (the TorchScript module is deterministic).
-    pub deterministic: bool,
-    win: Windows,
-    last: Option<(Vec<f32>, Vec<f32>)>,
-    /// (s, a, s') of every step whose successor was observed.
-    pub transitions: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>,
-    feature_dim: i64,
-}
-
-impl<'a> ContextActor<'a> {
-    pub fn new(sac: &'a Sac, task: Task, device: Device) -> ContextActor<'a> {
-        ContextActor::with_backend(PolicyBackend::Sac(sac), task, device)
-    }
-
-    pub fn with_backend(backend: PolicyBackend<'a>, task: Task, device: Device) -> ContextActor<'a> {
-        let f = 2 * task.obs_dim() as i64 + task.act_dim() as i64;
-        let win = Windows::new(1, backend.context_len(), f, device);
-        ContextActor { backend, device, deterministic: true, win, last: None, transitions: vec![], feature_dim: f }
-    }
-
-    /// Loads `policy.pt` with its `policy.json` (written by `redm export`).
-    pub fn from_torchscript(path: &Path, task: Task, device: Device) -> Result<ContextActor<'static>> {
-        let json_path = path.with_file_name("policy.json");
-        let spec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_path).with_context(|| format!("reading {} (written next to policy.pt by redm export)", json_path.display()))?)
-            .with_context(|| format!("{}: not JSON", json_path.display()))?;
-        if spec["task"].as_str() != Some(task.name()) {
-            bail!("{}: policy was trained for task {}, not {task}", path.display(), spec["task"]);
-        }
-        let context_len = spec["context_len"].as_i64().with_context(|| format!("{}: no context_len", json_path.display()))?;
-        let module = tch::CModule::load_on_device(path, device).with_context(|| format!("{}: not a loadable TorchScript module", path.display()))?;
-        Ok(ContextActor::with_backend(PolicyBackend::TorchScript { module, context_len, act_dim: task.act_dim() as i64 }, task, device))
-    }
-}
-
-impl Actor for ContextActor<'_> {
-    fn reset(&mut self) {
-        self.win = Windows::new(1, self.backend.context_len(), self.feature_dim, self.device);
-        self.last = None;
-    }
-
-    fn act(&mut self, obs: &[f32]) -> Vec<f32> {
-        let row = |v: &[f32]| Tensor::from_slice(v).to_device(self.device).unsqueeze(0);
-        let s = row(obs);
-        if let Some((ps, pa)) = self.last.take() {
-            self.win.push(&transition_features(&row(&ps), &row(&pa), &s));
-            self.transitions.push((ps, pa, obs.to_vec()));
-        }
-        let a = match &self.backend {
-            PolicyBackend::Sac(sac) => policy_action(sac, &s, (&self.win.window, &self.win.valid), self.deterministic),
-            PolicyBackend::TorchScript { module, act_dim, .. } => tch::no_grad(|| {
-                let valid = self.win.valid.to_kind(Kind::Float);
-                module.forward_ts(&[&s, &self.win.window, &valid]).map(|out| out.narrow(-1, 0, *act_dim)).unwrap_or_else(|_| Tensor::full([1, *act_dim], f64::NAN, (Kind::Float, self.device)))
-            }),
-        };
-        let a: Vec<f32> = Vec::try_from(a.view([-1])).unwrap_or_default();
-        self.last = Some((obs.to_vec(), a.clone()));
-        a
-    }
 }
 
 /// Minimal model error Δ (paper Section 4.2): mean over real transitions of
@@ -683,14 +574,14 @@ mod tests {
 
     #[test]
     fn windows_keep_the_last_k_transitions() {
-        let mut w = Windows::new(2, 3, 1, Device::Cpu);
+        let mut w = ContextWindow::new(2, 3, 1, Device::Cpu);
         for i in 1..=4 {
             w.push(&Tensor::full([2, 1], i as f64, (Kind::Float, Device::Cpu)));
         }
         let v: Vec<f32> = Vec::try_from(w.window.get(0).view([-1])).unwrap();
         assert_eq!(v, [2.0, 3.0, 4.0]);
         assert!(bool::try_from(w.valid.all()).unwrap());
-        let mut w = Windows::new(1, 3, 1, Device::Cpu);
+        let mut w = ContextWindow::new(1, 3, 1, Device::Cpu);
         w.push(&Tensor::ones([1, 1], (Kind::Float, Device::Cpu)));
         let valid: Vec<bool> = Vec::try_from(w.valid.view([-1])).unwrap();
         assert_eq!(valid, [false, false, true]);

@@ -10,7 +10,7 @@
 
 use crate::checkpoint;
 use crate::encoder::{ContextEncoder, EncoderConfig};
-use crate::eval::{evaluate, Actor};
+use crate::eval::{evaluate, ContextActor};
 use crate::gym::{Env, GymEnv};
 use crate::nn::{polyak_update, TanhGaussianActor, TwinQ};
 use crate::record;
@@ -245,19 +245,6 @@ impl Sac {
     }
 }
 
-/// The deterministic (mean) action of a plain SAC policy, one observation at a time.
-pub struct SacEvalActor<'a> {
-    pub sac: &'a Sac,
-    pub device: Device,
-}
-
-impl Actor for SacEvalActor<'_> {
-    fn act(&mut self, obs: &[f32]) -> Vec<f32> {
-        let x = Tensor::from_slice(obs).to_device(self.device).unsqueeze(0);
-        Vec::<f32>::try_from(self.sac.act(&x, None, true).view([-1])).unwrap_or_default()
-    }
-}
-
 /// Online SAC through the bridge (CleanRL's loop: uniform random actions for `learning_starts`
 /// steps, then one update per env step). Evaluates the deterministic policy every `eval_every`
 /// steps, writes metrics as it goes and the final checkpoint to `checkpoints/sac.safetensors`.
@@ -305,7 +292,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir) -> Result<
             learn_time += t.elapsed().as_secs_f64();
         }
         if step % spec.eval_every == 0 || step == spec.total_steps {
-            let res = evaluate(&mut eval_env, &mut SacEvalActor { sac: &sac, device: spec.device }, spec.eval_episodes, spec.seed + 10_000)?;
+            let res = evaluate(&mut eval_env, &mut ContextActor::new(&sac, task, spec.device), spec.eval_episodes, spec.seed + 10_000)?;
             log_eval(&mut metrics, &mut report, &res, spec.threshold, start, sac.updates as usize)?;
             metrics.log("train", &record! {"env_step" => step, "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "actor_loss" => last.actor_loss, "alpha" => last.alpha, "entropy" => last.entropy})?;
         }
