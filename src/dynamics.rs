@@ -229,6 +229,15 @@ impl GaussianEnsemble {
         (next, reward)
     }
 
+    /// s' = s + (μ + σ ε) · scale for given standard-normal draws `noise` (same shape as the Δs
+    /// part of the output), so that several rollouts can share one noise sequence: [E, B, o].
+    pub fn step_with_noise(&self, obs: &Tensor, act: &Tensor, noise: &Tensor) -> Tensor {
+        let (mean, logvar) = self.forward(obs, act);
+        let o = self.obs_dim;
+        let y = mean.narrow(-1, 0, o) + (logvar.narrow(-1, 0, o) * 0.5).exp() * noise;
+        y * self.delta_scale() + obs
+    }
+
     /// Indices of the elite members.
     pub fn elites(&self) -> Vec<i64> {
         let mask: Vec<f32> = Vec::try_from(&self.elite_mask).unwrap_or_default();

@@ -77,9 +77,13 @@ pub struct RedmConfig {
     pub init_scale: Vec<f64>,
     /// Trajectories per PPO epoch of model generation.
     pub generation_rollouts: i64,
-    /// Policy samples per state for the r^c estimate (1 is already unbiased; PPO averages over
+    /// Policy branches per state for the r^c estimate (1 is already unbiased; PPO averages over
     /// thousands of states per epoch).
     pub rc_samples: i64,
+    /// Steps of each policy branch for r^c. 1 is Eq. 2 as printed (the expected next reward); equal
+    /// to `planner_horizon` it puts r^c and r^e on one scale, and λ = 1 makes the model maximise
+    /// the policy's regret against the planner (see the module docs).
+    pub rc_horizon: i64,
     /// Trajectories per policy-optimisation epoch (spread evenly over the candidates).
     pub policy_rollouts: i64,
     /// SAC updates per policy-optimisation epoch.
@@ -110,6 +114,7 @@ impl Default for RedmConfig {
             init_scale: vec![1.0],
             generation_rollouts: 64,
             rc_samples: 1,
+            rc_horizon: 1,
             policy_rollouts: 128,
             sac_updates_per_epoch: 100,
             buffer_size: 200_000,
@@ -126,7 +131,7 @@ impl RedmConfig {
         if n != 1 && n != task.obs_dim() {
             bail!("key `redm.init_scale`: expected 1 or {} values for {task}, got {n}", task.obs_dim());
         }
-        for (k, v) in [("horizon", self.horizon), ("planner_trajectories", self.planner_trajectories), ("planner_horizon", self.planner_horizon), ("generation_rollouts", self.generation_rollouts), ("policy_rollouts", self.policy_rollouts), ("rc_samples", self.rc_samples)] {
+        for (k, v) in [("horizon", self.horizon), ("planner_trajectories", self.planner_trajectories), ("planner_horizon", self.planner_horizon), ("generation_rollouts", self.generation_rollouts), ("policy_rollouts", self.policy_rollouts), ("rc_samples", self.rc_samples), ("rc_horizon", self.rc_horizon)] {
             if v < 1 {
                 bail!("key `redm.{k}`: expected at least 1, got {v}");
             }
@@ -233,6 +238,40 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, sac: &Sac, task: Task, hor
     })
 }
 
+/// Who acts in a branch rollout from the generated states.
+enum Brancher<'a> {
+    /// The meta-policy, continuing its context window (r^c).
+    Policy(&'a Sac, ContextWindow),
+    /// Uniform random actions: the random-shooting planner of r^e.
+    Uniform,
+}
+
+/// Discounted return of branches from the rows of `s` [R, o] in `model` (E = 1) under the task's
+/// reward and terminal functions, one step per entry of `noise` ([R, o] standard-normal draws of
+/// the model at that step); rows where `live` is 0 (terminal starts) return 0.
+fn branch_return(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor, mut brancher: Brancher, noise: &[Tensor], gamma: f64) -> Tensor {
+    let b = task.action_bound();
+    let mut s = s.shallow_clone();
+    let mut alive = live.shallow_clone();
+    let mut ret = live.zeros_like();
+    let mut disc = 1.0;
+    for eps in noise {
+        let act = match &brancher {
+            Brancher::Policy(sac, win) => sac.act(&s, Some((&win.window, &win.valid)), false),
+            Brancher::Uniform => Tensor::rand([s.size()[0], task.act_dim() as i64], (Kind::Float, s.device())) * (2.0 * b) - b,
+        };
+        let sn = task.clip_to_bounds(&model.step_with_noise(&s, &act, eps).select(0, 0));
+        ret += task.reward(&s, &act, &sn) * &alive * disc;
+        alive = &alive * task.terminal(&sn).logical_not().to_kind(Kind::Float);
+        if let Brancher::Policy(_, win) = &mut brancher {
+            win.push(&transition_features(&s, &act, &sn));
+        }
+        disc *= gamma;
+        s = sn;
+    }
+    ret
+}
+
 /// Model-generation reward terms for every step of a rollout in `model` (E = 1).
 struct ModelReward {
     /// r^c(s_{t+1}) and r^e(s_{t+1}), [H, B] (0 where s_{t+1} is terminal).
@@ -240,43 +279,32 @@ struct ModelReward {
     re: Tensor,
 }
 
+/// r^c and r^e of Eq. 3 at every generated state s'. r^c is the policy's discounted return over
+/// `rc_horizon` steps from s' in the model (1 step: E_{a'~π(·|s',z')} r(s', a', s''), Eq. 2 as
+/// printed), averaged over `rc_samples` branches; r^e is the best of N uniform-random branches of
+/// `planner_horizon` steps. Every branch from the same s' sees the same model noise (common random
+/// numbers), so r^e - r^c measures what actions achieve, not which branch was lucky.
 fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, task: Task, cfg: &RedmConfig) -> ModelReward {
     tch::no_grad(|| {
         let h = r.next_obs.len() as i64;
         let n = r.next_obs[0].size()[0];
         let o = task.obs_dim() as i64;
-        let next = Tensor::stack(&r.next_obs, 0).view([h * n, o]);
-        let live = Tensor::stack(&r.terminal, 0).logical_not().view([h * n]).to_kind(Kind::Float);
-        // r^c (Eq. 2): E_{a' ~ π(·|s', z')} r(s', a', s''), s'' ~ T_μ(s', a'), rc_samples samples.
+        let rows = h * n;
+        let next = Tensor::stack(&r.next_obs, 0).view([rows, o]);
+        let live = Tensor::stack(&r.terminal, 0).logical_not().view([rows]).to_kind(Kind::Float);
+        let steps = cfg.rc_horizon.max(cfg.planner_horizon);
+        let noise: Vec<Tensor> = (0..steps).map(|_| Tensor::randn([rows, o], (Kind::Float, next.device()))).collect();
+        let rep = |t: &Tensor, k: i64| t.repeat_interleave_self_int(k, 0, None);
+        let branches = |k: i64, len: i64, brancher: Brancher| {
+            let eps: Vec<Tensor> = noise[..len as usize].iter().map(|e| rep(e, k)).collect();
+            branch_return(model, task, &rep(&next, k), &rep(&live, k), brancher, &eps, cfg.planner_gamma).view([rows, k])
+        };
         let c = cfg.rc_samples;
-        let wins: Vec<Tensor> = r.windows_after.iter().map(|w| w.0.shallow_clone()).collect();
-        let vals: Vec<Tensor> = r.windows_after.iter().map(|w| w.1.shallow_clone()).collect();
-        let (kw, f) = (wins[0].size()[1], wins[0].size()[2]);
-        let window = Tensor::stack(&wins, 0).view([h * n, kw, f]).repeat_interleave_self_int(c, 0, None);
-        let valid = Tensor::stack(&vals, 0).view([h * n, kw]).repeat_interleave_self_int(c, 0, None);
-        let s1 = next.repeat_interleave_self_int(c, 0, None);
-        let a1 = sac.act(&s1, Some((&window, &valid)), false);
-        let (s2, _) = model.sample(&s1, &a1, false);
-        let s2 = task.clip_to_bounds(&s2.select(0, 0));
-        let rc = task.reward(&s1, &a1, &s2).view([h * n, c]).mean_dim(1, false, Kind::Float) * &live;
-        // r^e: best discounted return of N uniform-random trajectories from s' in the model.
-        let np = cfg.planner_trajectories;
-        let mut s = next.repeat_interleave_self_int(np, 0, None);
-        let rows = s.size()[0];
-        let b = task.action_bound();
-        let mut ret = Tensor::zeros([rows], (Kind::Float, s.device()));
-        let mut alive = live.repeat_interleave_self_int(np, 0, None);
-        let mut disc = 1.0;
-        for _ in 0..cfg.planner_horizon {
-            let act = Tensor::rand([rows, task.act_dim() as i64], (Kind::Float, s.device())) * (2.0 * b) - b;
-            let (sn, _) = model.sample(&s, &act, false);
-            let sn = task.clip_to_bounds(&sn.select(0, 0));
-            ret = ret + task.reward(&s, &act, &sn) * &alive * disc;
-            alive = &alive * task.terminal(&sn).logical_not().to_kind(Kind::Float);
-            disc *= cfg.planner_gamma;
-            s = sn;
-        }
-        let re = ret.view([h * n, np]).amax(&[1i64][..], false) * &live;
+        let stack = |i: usize| Tensor::stack(&r.windows_after.iter().map(|w| if i == 0 { w.0.shallow_clone() } else { w.1.shallow_clone() }).collect::<Vec<_>>(), 0);
+        let (window, valid) = (stack(0), stack(1));
+        let win = ContextWindow { window: rep(&window.view([rows, window.size()[2], window.size()[3]]), c), valid: rep(&valid.view([rows, valid.size()[2]]), c) };
+        let rc = branches(c, cfg.rc_horizon, Brancher::Policy(sac, win)).mean_dim(1, false, Kind::Float);
+        let re = branches(cfg.planner_trajectories, cfg.planner_horizon, Brancher::Uniform).amax(&[1i64][..], false);
         ModelReward { rc: rc.view([h, n]), re: re.view([h, n]) }
     })
 }
@@ -570,6 +598,29 @@ mod tests {
         let scale: Vec<f32> = Vec::try_from(m.delta_scale()).unwrap();
         // half-ranges 0.9 and 0.07 times delta_scale 0.1
         assert!((scale[0] - 0.09).abs() < 1e-6 && (scale[1] - 0.007).abs() < 1e-6, "{scale:?}");
+    }
+
+    #[test]
+    fn branches_share_noise_and_mask_terminal_starts() {
+        let cfg = RedmConfig::default();
+        let task = Task::InvertedPendulum;
+        let m = new_candidate(task, &cfg, Device::Cpu).unwrap();
+        let s = Tensor::zeros([6, 4], (Kind::Float, Device::Cpu));
+        let live = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 0.0, 1.0, 0.0]);
+        // Zero noise: one step from upright stays near upright (IP reward 1), dead rows give 0.
+        let eps = [Tensor::zeros([6, 4], (Kind::Float, Device::Cpu))];
+        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Brancher::Uniform, &eps, 0.99)).unwrap();
+        assert_eq!(ret, [1.0, 1.0, 1.0, 0.0, 1.0, 0.0]);
+        // A huge shared draw pushes every branch past the angle limit whatever the action: all 0.
+        let eps = [Tensor::full([6, 4], 50.0, (Kind::Float, Device::Cpu))];
+        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Brancher::Uniform, &eps, 0.99)).unwrap();
+        assert_eq!(ret, [0.0; 6]);
+        // step_with_noise is the mean plus σ ε in the candidate's units.
+        let a = Tensor::zeros([6, 1], (Kind::Float, Device::Cpu));
+        let (mean, logvar) = m.forward(&s, &a);
+        let e = Tensor::randn([6, 4], (Kind::Float, Device::Cpu));
+        let want = (mean + (logvar * 0.5).exp() * &e) * m.delta_scale() + &s;
+        assert!(bool::try_from(m.step_with_noise(&s, &a, &e).allclose(&want, 1e-6, 1e-6, false)).unwrap());
     }
 
     #[test]
