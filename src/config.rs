@@ -5,6 +5,7 @@
 
 use crate::dynamics::DynamicsConfig;
 use crate::encoder::EncoderConfig;
+use crate::finetune::FinetuneConfig;
 use crate::rehearsal::RedmConfig;
 use crate::rl::ppo::PpoConfig;
 use crate::rl::sac::SacConfig;
@@ -24,6 +25,7 @@ pub struct Config {
     pub dynamics: DynamicsConfig,
     pub encoder: EncoderConfig,
     pub redm: RedmConfig,
+    pub finetune: FinetuneConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -82,6 +84,7 @@ impl Default for Config {
             dynamics: DynamicsConfig::default(),
             encoder: EncoderConfig::default(),
             redm: RedmConfig::default(),
+            finetune: FinetuneConfig::default(),
         }
     }
 }
@@ -171,6 +174,26 @@ impl Config {
 
     pub fn to_toml(&self) -> Result<String> {
         toml::to_string_pretty(self).context("serialising the resolved config")
+    }
+
+    /// The keys that decide the shapes of a ReDM run's networks (task, policy, encoder,
+    /// candidate models), flattened to `section.key`: a checkpoint only loads under the same values.
+    pub fn architecture(&self) -> std::collections::BTreeMap<String, serde_json::Value> {
+        let mut out = std::collections::BTreeMap::new();
+        out.insert("run.task".to_string(), serde_json::json!(self.run.task.name()));
+        out.insert("sac.hidden".to_string(), serde_json::json!(self.sac.hidden));
+        out.insert("redm.model_hidden".to_string(), serde_json::json!(self.redm.model_hidden));
+        if let Ok(serde_json::Value::Object(enc)) = serde_json::to_value(&self.encoder) {
+            out.extend(enc.into_iter().map(|(k, v)| (format!("encoder.{k}"), v)));
+        }
+        out
+    }
+
+    /// FNV-1a hash of the resolved TOML, recorded with checkpoints to tell configs apart.
+    pub fn hash(&self) -> String {
+        let text = self.to_toml().unwrap_or_default();
+        let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+        format!("{h:016x}")
     }
 }
 

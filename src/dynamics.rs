@@ -193,6 +193,13 @@ impl GaussianEnsemble {
         });
     }
 
+    /// Sets the (learnable) upper bound of the output std, in output units, for every member.
+    pub fn set_max_std(&mut self, std: f64) {
+        tch::no_grad(|| {
+            let _ = self.max_logvar.fill_(2.0 * std.ln());
+        });
+    }
+
     /// Scale of the Δs outputs.
     pub fn delta_scale(&self) -> Tensor {
         self.target_scale.narrow(-1, 0, self.obs_dim)

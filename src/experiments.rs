@@ -27,6 +27,8 @@ pub struct ExperimentArgs {
     pub quick: bool,
     /// `--task` was given: restrict multi-task experiments to it.
     pub task_given: bool,
+    /// finetune: the rehearsed run to start from (None: train one per seed).
+    pub from: Option<std::path::PathBuf>,
 }
 
 pub const NAMES: &[&str] = &["sac-online", "ppo-online", "dynamics-fit", "zero-data", "ablation", "limited-data", "mismatch", "finetune"];
@@ -38,7 +40,7 @@ pub fn run(name: &str, config: &Config, overrides: &[Override], args: &Experimen
         "zero-data" => zero_data(config, overrides, args, device),
         "ablation" => ablation(config, overrides, args, device),
         "limited-data" | "mismatch" => bail!("experiment `{name}` is not yet implemented (issue #5)"),
-        "finetune" => bail!("experiment `{name}` is not yet implemented (issue #6)"),
+        "finetune" => finetune_experiment(config, overrides, args, device),
         other => bail!("unknown experiment `{other}`; expected one of {}", NAMES.join(", ")),
     }
 }
@@ -458,6 +460,90 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
     let md = format!("# Ablation on InvertedPendulum (paper Section 4.2)\n\nSeeds {:?}{}.\n\n{md}", args.seeds, if args.quick { ", quick settings" } else { ", 10 candidates per run" });
     std::fs::write(exp.path.join("summary.md"), &md)?;
     plot(&json!({"title": "Figure 6: sorted (return in candidate - real return)", "xlabel": "candidate (sorted)", "ylabel": "relative performance", "series": fig6}), &exp.path.join("plots/figure6_relative_performance.png"))?;
+    println!("{md}\nwritten to {}", exp.path.display());
+    Ok(())
+}
+
+/// Paper Section 4.1 / Figure 3: the rehearsed policy fine-tuned with a few real trajectories
+/// against the same architecture trained from scratch on the same data budget, at several
+/// gravities of InvertedPendulum (or `--task`'s parameters).
+fn finetune_experiment(config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
+    let task = if args.task_given { config.run.task } else { Task::InvertedPendulum };
+    let p = task.param();
+    let params: Vec<f64> = if args.quick { vec![p.default] } else { vec![p.paper_values[0], p.default, p.paper_values[p.paper_values.len() - 1]] };
+    let mut exp_cfg = config.clone();
+    exp_cfg.run.task = task;
+    exp_cfg.run.seed = args.seeds[0];
+    let exp = RunDir::create(&exp_cfg, "experiment-finetune")?;
+    let mut ft_ov: Vec<Override> = overrides.to_vec();
+    if args.quick {
+        ft_ov.extend(["finetune.episodes=2", "finetune.eval_at=[0,1,2]", "finetune.updates_per_step=2"].iter().map(|s| Override::set(s)));
+    }
+    // results[param][method] = per seed, the points.
+    let methods = ["redm", "scratch"];
+    let mut results: Vec<Vec<Vec<Vec<crate::finetune::FinetunePoint>>>> = vec![vec![vec![]; methods.len()]; params.len()];
+    let start = Instant::now();
+    for &seed in &args.seeds {
+        let (rehearsed_cfg, ckpt) = match &args.from {
+            Some(dir) => (Config::load(Some(&dir.join("config.toml")), &[])?, dir.join("checkpoints/policy.safetensors")),
+            None => {
+                let cfg = task_config(task, overrides, args.quick, seed)?;
+                run::seed_everything(seed);
+                let dir = exp.child(&format!("rehearsal/seed_{seed}"))?;
+                std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
+                let trained = rehearsal::train(&cfg, dir, false, device)?;
+                (cfg, trained.run.path.join("checkpoints/policy.safetensors"))
+            }
+        };
+        for (i, &param) in params.iter().enumerate() {
+            for (j, method) in methods.iter().enumerate() {
+                let mut ov = ft_ov.clone();
+                ov.push(Override::flag("param", "run.param", param));
+                ov.push(Override::flag("seed", "run.seed", seed as i64));
+                let cfg = Config::from_toml(&rehearsed_cfg.to_toml()?, "the rehearsed run's config", &ov)?;
+                run::seed_everything(seed);
+                let mut sac = rehearsal::new_policy(&cfg, device)?;
+                if *method == "redm" {
+                    sac.load(&ckpt)?;
+                }
+                let dir = exp.child(&format!("{}_{param}/{method}/seed_{seed}", p.name))?;
+                let points = crate::finetune::finetune(&cfg, &mut sac, None, &dir, device)?;
+                eprintln!("finetune {task} {}={param} {method} seed {seed}: {:?} ({:.0} s so far)", p.name, points.iter().map(|q| q.return_mean).collect::<Vec<_>>(), start.elapsed().as_secs_f64());
+                results[i][j].push(points);
+            }
+        }
+    }
+    let eval_at: Vec<usize> = results[0][0][0].iter().map(|q| q.episodes).collect();
+    let mut md = format!("| {} | method | {} |\n|---|---|{}\n", p.name, eval_at.iter().map(|e| format!("after {e} episodes")).collect::<Vec<_>>().join(" | "), "---|".repeat(eval_at.len()));
+    let mut csv = String::from("param,method,episodes,env_steps_mean,return_mean,return_std,seeds\n");
+    let mut series = vec![];
+    for (i, &param) in params.iter().enumerate() {
+        for (j, method) in methods.iter().enumerate() {
+            let runs = &results[i][j];
+            let mut cells = vec![];
+            let mut ys = vec![];
+            for k in 0..eval_at.len() {
+                let (m, sd) = mean_std(&runs.iter().map(|r| r[k].return_mean).collect::<Vec<_>>());
+                let steps = runs.iter().map(|r| r[k].env_steps as f64).sum::<f64>() / runs.len() as f64;
+                cells.push(format!("{m:.1} ± {sd:.1}"));
+                csv += &format!("{param},{method},{},{steps},{m},{sd},{}\n", eval_at[k], args.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(";"));
+                ys.push(m);
+            }
+            md += &format!("| {param} | {method} | {} |\n", cells.join(" | "));
+            series.push(json!({"label": format!("{method}, {} {param}", p.name), "x": eval_at, "y": ys}));
+        }
+    }
+    let md = format!(
+        "# Fine-tuning with a few trajectories (paper Figure 3)\n\nTask {task}; seeds {:?}; rehearsed policy {}; `redm` continues SAC on the rehearsed adaptive policy, `scratch` trains the same architecture from a fresh init on the same number of real episodes ({} SAC updates per env step, deterministic evaluation with {} episodes). Wall time {:.0} s.\n\n{md}",
+        args.seeds,
+        args.from.as_ref().map_or("trained per seed with the shipped config".to_string(), |d| d.display().to_string()),
+        Config::from_toml(&config.to_toml()?, "config", &ft_ov)?.finetune.updates_per_step,
+        config.eval.episodes,
+        start.elapsed().as_secs_f64()
+    );
+    std::fs::write(exp.path.join("finetune.csv"), &csv)?;
+    std::fs::write(exp.path.join("summary.md"), &md)?;
+    plot(&json!({"title": format!("Figure 3: fine-tuning on {}", task.gym_id()), "xlabel": "real episodes", "ylabel": "return", "series": series}), &exp.path.join("plots/figure3_finetune.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }

@@ -1,34 +1,56 @@
 //! Policies that leave redm: the adaptive policy (context encoder + actor) as a traced
-//! TorchScript module, `export/policy.pt`, described by `export/policy.json`.
+//! TorchScript module, `export/policy.pt`, its weights as `export/policy_weights.safetensors`,
+//! both described by `export/policy.json`.
 //!
 //! The module's `forward(obs [B, o], window [B, K, 2o + a], valid [B, K] float 0/1)` returns one
 //! `[B, 3a]` tensor `[action | mean | log_std]`: the deterministic action in the env's bounds, and
 //! the pre-tanh Gaussian's mean and log-std for analysis. The window holds the last K transitions
 //! (s, a, s' - s) before acting, oldest first, right-aligned; empty slots are zeros with valid 0.
-//! Traced TorchScript holds the weights as constants and freezes K and the layout.
+//! Traced TorchScript holds the weights as constants and freezes K and the layout; the safetensors
+//! file is for training further in Python: its names are the `state_dict()` keys of `RedmActor` in
+//! `scripts/redm_policy.py`, which `policy.json`'s `architecture` rebuilds.
 
+use crate::checkpoint;
+use crate::nn::{LOG_STD_MAX, LOG_STD_MIN};
 use crate::rl::sac::Sac;
 use crate::tasks::Task;
 use anyhow::{Context, Result};
 use std::path::Path;
 use tch::{CModule, Kind, Tensor};
 
-/// Writes `policy.pt` and `policy.json` into `dir`.
+/// The weights file inside the export folder (named in `policy.json`).
+pub const WEIGHTS_FILE: &str = "policy_weights.safetensors";
+
+/// Writes `policy.pt`, `policy_weights.safetensors` and, last, `policy.json` into `dir`.
 pub fn export_policy(sac: &mut Sac, task: Task, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     // Tracing stores weights as constants, which must not require grad.
     sac.actor_vs.freeze();
     sac.critic_vs.freeze();
     let traced = trace(sac, task, dir);
     sac.actor_vs.unfreeze();
     sac.critic_vs.unfreeze();
-    traced
+    traced?;
+    write_weights(sac, &dir.join(WEIGHTS_FILE))?;
+    write_spec(sac, task, dir)
+}
+
+/// The actor's store as `actor.*` and the encoder's variables, which live in the critic's store
+/// (the critic loss trains the encoder), as `encoder.*`; the critics themselves are left out.
+fn write_weights(sac: &Sac, path: &Path) -> Result<()> {
+    let encoder: Vec<(String, Tensor)> = sac.critic_vs.variables().into_iter().filter(|(name, _)| name.starts_with("encoder.")).collect();
+    let encoder: Vec<(&str, &Tensor)> = encoder.iter().map(|(name, t)| (name.as_str(), t)).collect();
+    checkpoint::save(path, &[("actor", &sac.actor_vs)], &encoder)
+}
+
+/// (obs dim, action dim, window slots K, transition features 2o + a) of the exported inputs.
+fn layout(sac: &Sac, task: Task) -> (i64, i64, i64, i64) {
+    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    (o, a, sac.context_len.max(1), 2 * o + a)
 }
 
 fn trace(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
-    std::fs::create_dir_all(dir)?;
-    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
-    let k = sac.context_len.max(1);
-    let f = 2 * o + a;
+    let (o, _, k, f) = layout(sac, task);
     let device = sac.actor_vs.device();
     let inputs = [
         Tensor::zeros([1, o], (Kind::Float, device)),
@@ -50,7 +72,11 @@ fn trace(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
     })
     .context("tracing the policy")?;
     let path = dir.join("policy.pt");
-    module.save(&path).with_context(|| format!("writing {}", path.display()))?;
+    module.save(&path).with_context(|| format!("writing {}", path.display()))
+}
+
+fn write_spec(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
+    let (o, a, k, f) = layout(sac, task);
     let json = serde_json::json!({
         "format": "redm TorchScript policy v1",
         "redm_version": env!("CARGO_PKG_VERSION"),
@@ -66,6 +92,11 @@ fn trace(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
             "meaning": "columns [0, a): deterministic action bound * tanh(mean) in the env's bounds; [a, 2a): mean and [2a, 3a): log-std of the pre-tanh Gaussian"},
         "context_len": sac.context_len,
         "action_bound": task.action_bound(),
+        "weights": WEIGHTS_FILE,
+        "architecture": {
+            "actor": {"hidden": sac.cfg.hidden, "log_std_min": LOG_STD_MIN, "log_std_max": LOG_STD_MAX},
+            "encoder": sac.encoder_cfg,
+        },
     });
     crate::run::write_json(&dir.join("policy.json"), &json)
 }

@@ -12,7 +12,7 @@
 //! - [`rehearsal`]: ReDM — candidate generation (Alg. 2), policy optimisation (Alg. 3), the loop (Alg. 4)
 //! - [`eval`]: policy evaluation in real environments
 //! - [`experiments`]: `redm experiment NAME`, runs that train for real and write their numbers
-//! - [`export`]: TorchScript export of the adaptive policy
+//! - [`export`]: export of the adaptive policy (TorchScript, and safetensors weights for a mirrored `nn.Module`)
 //! - [`bench`]: side-by-side benchmarks against reference implementations
 
 pub mod bench;
@@ -22,6 +22,7 @@ pub mod dynamics;
 pub mod encoder;
 pub mod eval;
 pub mod experiments;
+pub mod finetune;
 pub mod export;
 pub mod gym;
 pub mod nn;

@@ -121,6 +121,9 @@ enum Command {
         /// Small settings that finish in minutes (pipeline check, not the score).
         #[arg(long)]
         quick: bool,
+        /// finetune: start from this rehearsed run instead of training one per seed.
+        #[arg(long, value_name = "RUN_DIR")]
+        from: Option<PathBuf>,
     },
     /// List the tasks, their spaces and their parameters.
     Envs,
@@ -208,9 +211,13 @@ fn real_main(cli: Cli) -> Result<()> {
             ov.push(Override::flag("episodes", "eval.episodes", *n as i64));
         }
     }
-    // A resumed run continues with the configuration it was started with.
+    if let Command::Finetune { episodes: Some(n), .. } = &cli.command {
+        ov.push(Override::flag("episodes", "finetune.episodes", *n as i64));
+    }
+    // A resumed run continues with the configuration it was started with; fine-tuning starts from
+    // the rehearsed run's.
     let config_file = match &cli.command {
-        Command::Train { resume: Some(dir), .. } => Some(dir.join("config.toml")),
+        Command::Train { resume: Some(dir), .. } | Command::Finetune { run_dir: dir, .. } => Some(dir.join("config.toml")),
         _ => common.config.clone(),
     };
     let mut config = Config::load(config_file.as_deref(), &ov)?;
@@ -310,14 +317,38 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("wrote {} and {}", out.join("policy.pt").display(), out.join("policy.json").display());
             Ok(())
         }
-        Command::Finetune { .. } => not_yet("online fine-tuning", 6),
+        Command::Finetune { run_dir, .. } => {
+            let trained = Config::load(Some(&run_dir.join("config.toml")), &[])?.run.task;
+            if config.run.task != trained {
+                bail!("{}: the run trained {trained}, not {}", run_dir.display(), config.run.task);
+            }
+            run::seed_everything(config.run.seed);
+            let mut sac = redm::rehearsal::new_policy(&config, device)?;
+            sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
+            let models = if config.finetune.model_rollouts_per_episode > 0 {
+                let set = redm::rehearsal::load_candidates(&run_dir, &config, device)?;
+                Some(redm::dynamics::GaussianEnsemble::stack(&set.iter().collect::<Vec<_>>())?)
+            } else {
+                None
+            };
+            let dir = RunDir::create(&config, "finetune")?;
+            write_json(&dir.path.join("parent.json"), &serde_json::json!({"parent": run_dir, "policy": run_dir.join("checkpoints").join("policy.safetensors")}))?;
+            let points = redm::finetune::finetune(&config, &mut sac, models.as_ref(), &dir, device)?;
+            redm::export::export_policy(&mut sac, config.run.task, &dir.path.join("export"))?;
+            let task = config.run.task;
+            println!("{task} {}={}: fine-tuned {} from {}", task.param().name, config.run.param.unwrap_or(task.param().default), dir.path.display(), run_dir.display());
+            for p in &points {
+                println!("  after {:>3} episodes ({:>6} env steps): return {:.1} ± {:.1}", p.episodes, p.env_steps, p.return_mean, p.return_std);
+            }
+            Ok(())
+        }
         Command::Collect { .. } => not_yet("dataset collection", 5),
-        Command::Experiment { name, seeds, steps, eval_every, quick, .. } => {
+        Command::Experiment { name, seeds, steps, eval_every, quick, from, .. } => {
             let seeds = seeds
                 .split(',')
                 .map(|s| s.trim().parse::<u64>().map_err(|e| anyhow::anyhow!("--seeds {seeds}: `{s}` is not a seed: {e}")))
                 .collect::<Result<Vec<_>>>()?;
-            let args = redm::experiments::ExperimentArgs { seeds, steps, eval_every, quick, task_given };
+            let args = redm::experiments::ExperimentArgs { seeds, steps, eval_every, quick, task_given, from };
             redm::experiments::run(&name, &config, &ov, &args, device)
         }
     }

@@ -35,6 +35,21 @@ use std::time::Instant;
 use tch::nn::{self as tnn, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
+/// How the model-generation objective of Eq. 3, max_M E[-r^c + λ r^e], is turned into PPO experience.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Objective {
+    /// As printed: per generated state s' on the policy's trajectories, reward -r^c(s') + λ r^e(s')
+    /// with r^e from random branches that are not the model's PPO experience.
+    Eq3,
+    /// Trajectory level: from each start, the policy's trajectory earns the model -r per step and
+    /// the best of N uniform-random trajectories +λ r per step, both as the model's PPO experience.
+    /// The model is credited for how it treats other actions too, so it can learn dynamics in which
+    /// the policy fails while some plan succeeds (λ = 1: the policy's regret against the planner,
+    /// as in PAIRED, Dennis et al. 2020, which the paper cites).
+    Regret,
+}
+
 /// Which parts of the model-generation reward are used (paper Section 4.2 ablations).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -72,6 +87,9 @@ pub struct RedmConfig {
     pub model_hidden: Vec<i64>,
     /// A candidate predicts Δs in units of `delta_scale` x half the state-bound range per dimension.
     pub delta_scale: f64,
+    /// Initial upper bound of a fresh candidate's noise std in those units (learnable). A std of 1
+    /// unit is a random walk that ends most rollouts by luck, whatever the policy does.
+    pub model_max_std: f64,
     /// Std of the rehearsal initial states per dimension (paper: N(0, I), i.e. 1; one value is
     /// broadcast), clipped to the task's state bounds and resampled where terminal.
     pub init_scale: Vec<f64>,
@@ -91,6 +109,7 @@ pub struct RedmConfig {
     /// Capacity of the meta-policy's replay buffer (transitions).
     pub buffer_size: i64,
     pub ablation: Ablation,
+    pub objective: Objective,
     /// Evaluate in the real environment (return, minimal model error) every this many iterations
     /// (0: never). Training never uses what it sees there.
     pub eval_every: usize,
@@ -111,6 +130,7 @@ impl Default for RedmConfig {
             e_total: 25,
             model_hidden: vec![64, 64],
             delta_scale: 0.1,
+            model_max_std: 1.28,
             init_scale: vec![1.0],
             generation_rollouts: 64,
             rc_samples: 1,
@@ -119,6 +139,7 @@ impl Default for RedmConfig {
             sac_updates_per_epoch: 100,
             buffer_size: 200_000,
             ablation: Ablation::None,
+            objective: Objective::Eq3,
             eval_every: 1,
             generator: PpoConfig { lr: 1e-3, anneal_lr: false, update_epochs: 5, minibatches: 4, hidden: vec![64, 64], ..PpoConfig::default() },
         }
@@ -158,6 +179,7 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
     m.set_scaler(&Tensor::from_slice(&mu).to_device(device), &Tensor::from_slice(&std).to_device(device));
     let scale: Vec<f32> = half.iter().map(|h| h * cfg.delta_scale as f32).collect();
     m.set_target_scale(&Tensor::from_slice(&scale).to_device(device));
+    m.set_max_std(cfg.model_max_std);
     Ok(m)
 }
 
@@ -180,8 +202,29 @@ pub fn initial_states(task: Task, cfg: &RedmConfig, n: i64, device: Device) -> T
     s
 }
 
-/// One batch of H-step rollouts of the meta-policy in candidate models; time-major lists of
-/// `[B, ·]` tensors. Trajectory b runs in member `b / per_model` of the (stacked) models.
+/// Who acts in a rollout of a candidate model.
+#[derive(Clone, Copy)]
+enum Behaviour<'a> {
+    /// The meta-policy with its context window.
+    Policy(&'a Sac),
+    /// Uniform random actions: the random-shooting planner.
+    Uniform,
+}
+
+impl Behaviour<'_> {
+    fn act(self, task: Task, s: &Tensor, win: &ContextWindow) -> Tensor {
+        match self {
+            Behaviour::Policy(sac) => sac.act(s, Some((&win.window, &win.valid)), false),
+            Behaviour::Uniform => {
+                let b = task.action_bound();
+                Tensor::rand([s.size()[0], task.act_dim() as i64], (Kind::Float, s.device())) * (2.0 * b) - b
+            }
+        }
+    }
+}
+
+/// One batch of H-step rollouts in candidate models; time-major lists of `[B, ·]` tensors.
+/// Trajectory b runs in member `b / per_model` of the (stacked) models.
 struct Rollout {
     obs: Vec<Tensor>,
     act: Vec<Tensor>,
@@ -195,32 +238,62 @@ struct Rollout {
     alive: Vec<Tensor>,
     /// Policy windows before acting at s_{t+1} (for r^c) — index t holds the window after step t.
     windows_after: Vec<(Tensor, Tensor)>,
-    /// The policy's action at s_H (bootstraps the model's value at the horizon).
+    /// The action at s_H (bootstraps the model's value at the horizon).
     final_action: Tensor,
 }
 
-/// Rolls out `horizon` steps from `s0` ([members x per_model, o]).
-fn rollout(models: &GaussianEnsemble, per_model: i64, sac: &Sac, task: Task, horizon: i64, s0: &Tensor) -> Rollout {
+impl Rollout {
+    /// Undiscounted return of each trajectory, [B].
+    fn returns(&self) -> Tensor {
+        (Tensor::stack(&self.reward, 0) * Tensor::stack(&self.alive, 0)).sum_dim_intlist(0, false, Kind::Float)
+    }
+
+    /// The trajectories `idx` only.
+    fn select(&self, idx: &Tensor) -> Rollout {
+        let pick = |v: &Vec<Tensor>| v.iter().map(|t| t.index_select(0, idx)).collect();
+        let windows_after = self.windows_after.iter().map(|(w, v)| (w.index_select(0, idx), v.index_select(0, idx))).collect();
+        Rollout {
+            obs: pick(&self.obs),
+            act: pick(&self.act),
+            next_obs: pick(&self.next_obs),
+            y: pick(&self.y),
+            model_log_prob: pick(&self.model_log_prob),
+            reward: pick(&self.reward),
+            terminal: pick(&self.terminal),
+            alive: pick(&self.alive),
+            windows_after,
+            final_action: self.final_action.index_select(0, idx),
+        }
+    }
+}
+
+/// Rolls out `horizon` steps from `s0` ([members x per_model, o]). `noise[t]` ([B, o]), when
+/// given, are the models' standard-normal draws at step t (shared with other rollouts).
+fn rollout(models: &GaussianEnsemble, per_model: i64, who: Behaviour, task: Task, horizon: i64, s0: &Tensor, noise: Option<&[Tensor]>) -> Rollout {
     tch::no_grad(|| {
         let device = s0.device();
         let m = models.members;
         let n = m * per_model;
         let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+        let context_len = if let Behaviour::Policy(sac) = who { sac.context_len } else { 0 };
         let mut s = s0.shallow_clone();
-        let mut win = ContextWindow::new(n, sac.context_len, 2 * o + a, device);
+        let mut win = ContextWindow::new(n, context_len, 2 * o + a, device);
         let mut alive = Tensor::ones([n], (Kind::Float, device));
         let scale = models.delta_scale();
         let mut r = Rollout { obs: vec![], act: vec![], next_obs: vec![], y: vec![], model_log_prob: vec![], reward: vec![], terminal: vec![], alive: vec![], windows_after: vec![], final_action: Tensor::new() };
-        for _ in 0..horizon {
-            let act = sac.act(&s, Some((&win.window, &win.valid)), false);
+        for t in 0..horizon {
+            let act = who.act(task, &s, &win);
             let (mean, logvar) = models.forward(&s.view([m, per_model, o]), &act.view([m, per_model, a]));
             let log_std = &logvar * 0.5;
-            let y = &mean + log_std.exp() * mean.randn_like();
+            let eps = noise.map_or_else(|| mean.randn_like(), |z| z[t as usize].view([m, per_model, o]));
+            let y = &mean + log_std.exp() * eps;
             let lp = gaussian_log_prob(&y, &mean, &log_std).sum_dim_intlist(-1, false, Kind::Float).view([n]);
             let s_next = task.clip_to_bounds(&(s.view([m, per_model, o]) + &y * &scale).view([n, o]));
             let term = task.terminal(&s_next);
             let rew = task.reward(&s, &act, &s_next);
-            win.push(&transition_features(&s, &act, &s_next));
+            if context_len > 0 {
+                win.push(&transition_features(&s, &act, &s_next));
+            }
             r.obs.push(s.shallow_clone());
             r.act.push(act);
             r.next_obs.push(s_next.shallow_clone());
@@ -233,37 +306,25 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, sac: &Sac, task: Task, hor
             alive = &alive * (1.0 - term.to_kind(Kind::Float));
             s = s_next;
         }
-        r.final_action = sac.act(&s, Some((&win.window, &win.valid)), false);
+        r.final_action = who.act(task, &s, &win);
         r
     })
-}
-
-/// Who acts in a branch rollout from the generated states.
-enum Brancher<'a> {
-    /// The meta-policy, continuing its context window (r^c).
-    Policy(&'a Sac, ContextWindow),
-    /// Uniform random actions: the random-shooting planner of r^e.
-    Uniform,
 }
 
 /// Discounted return of branches from the rows of `s` [R, o] in `model` (E = 1) under the task's
 /// reward and terminal functions, one step per entry of `noise` ([R, o] standard-normal draws of
 /// the model at that step); rows where `live` is 0 (terminal starts) return 0.
-fn branch_return(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor, mut brancher: Brancher, noise: &[Tensor], gamma: f64) -> Tensor {
-    let b = task.action_bound();
+fn branch_return(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor, who: Behaviour, mut win: ContextWindow, noise: &[Tensor], gamma: f64) -> Tensor {
     let mut s = s.shallow_clone();
     let mut alive = live.shallow_clone();
     let mut ret = live.zeros_like();
     let mut disc = 1.0;
     for eps in noise {
-        let act = match &brancher {
-            Brancher::Policy(sac, win) => sac.act(&s, Some((&win.window, &win.valid)), false),
-            Brancher::Uniform => Tensor::rand([s.size()[0], task.act_dim() as i64], (Kind::Float, s.device())) * (2.0 * b) - b,
-        };
+        let act = who.act(task, &s, &win);
         let sn = task.clip_to_bounds(&model.step_with_noise(&s, &act, eps).select(0, 0));
         ret += task.reward(&s, &act, &sn) * &alive * disc;
         alive = &alive * task.terminal(&sn).logical_not().to_kind(Kind::Float);
-        if let Brancher::Policy(_, win) = &mut brancher {
+        if matches!(who, Behaviour::Policy(_)) {
             win.push(&transition_features(&s, &act, &sn));
         }
         disc *= gamma;
@@ -295,16 +356,17 @@ fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, task: Task, cf
         let steps = cfg.rc_horizon.max(cfg.planner_horizon);
         let noise: Vec<Tensor> = (0..steps).map(|_| Tensor::randn([rows, o], (Kind::Float, next.device()))).collect();
         let rep = |t: &Tensor, k: i64| t.repeat_interleave_self_int(k, 0, None);
-        let branches = |k: i64, len: i64, brancher: Brancher| {
+        let branches = |k: i64, len: i64, who: Behaviour, win: ContextWindow| {
             let eps: Vec<Tensor> = noise[..len as usize].iter().map(|e| rep(e, k)).collect();
-            branch_return(model, task, &rep(&next, k), &rep(&live, k), brancher, &eps, cfg.planner_gamma).view([rows, k])
+            branch_return(model, task, &rep(&next, k), &rep(&live, k), who, win, &eps, cfg.planner_gamma).view([rows, k])
         };
         let c = cfg.rc_samples;
         let stack = |i: usize| Tensor::stack(&r.windows_after.iter().map(|w| if i == 0 { w.0.shallow_clone() } else { w.1.shallow_clone() }).collect::<Vec<_>>(), 0);
         let (window, valid) = (stack(0), stack(1));
         let win = ContextWindow { window: rep(&window.view([rows, window.size()[2], window.size()[3]]), c), valid: rep(&valid.view([rows, valid.size()[2]]), c) };
-        let rc = branches(c, cfg.rc_horizon, Brancher::Policy(sac, win)).mean_dim(1, false, Kind::Float);
-        let re = branches(cfg.planner_trajectories, cfg.planner_horizon, Brancher::Uniform).amax(&[1i64][..], false);
+        let rc = branches(c, cfg.rc_horizon, Behaviour::Policy(sac), win).mean_dim(1, false, Kind::Float);
+        let none = ContextWindow::new(1, 0, 1, next.device());
+        let re = branches(cfg.planner_trajectories, cfg.planner_horizon, Behaviour::Uniform, none).amax(&[1i64][..], false);
         ModelReward { rc: rc.view([h, n]), re: re.view([h, n]) }
     })
 }
@@ -312,15 +374,56 @@ fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, task: Task, cf
 /// Statistics of one generated candidate.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct GenerationStats {
+    /// Eq3: mean r^c over generated states; Regret: the policy's mean H-step return in the model.
     pub rc_mean: f64,
+    /// Eq3: mean r^e over generated states; Regret: the best random trajectory's mean return.
     pub re_mean: f64,
+    /// Mean model reward per state (Eq3) or per start (Regret: λ·best − policy).
     pub model_reward_mean: f64,
     pub policy_reward_in_model: f64,
     pub ppo: ppo::PpoStats,
     pub seconds: f64,
 }
 
-/// Algorithm 2: trains a new candidate model by PPO against the current meta-policy.
+/// The model's PPO experience from one rollout with per-step model rewards `reward` [H, B]:
+/// observation (s, a, flag) where `flag` tells the critic (never the model, which only reads
+/// (s, a)) who acted, so one value function serves both kinds of trajectory.
+fn model_experience(r: &Rollout, reward: &Tensor, flag: f64, value: &Mlp, gcfg: &PpoConfig) -> PpoBatch {
+    let h = r.obs.len() as i64;
+    let n = r.obs[0].size()[0];
+    let device = reward.device();
+    let tag = |t: Tensor| Tensor::cat(&[&t, &t.narrow(-1, 0, 1).full_like(flag)], -1);
+    let alive = Tensor::stack(&r.alive, 0);
+    let obs = tag(Tensor::cat(&[Tensor::stack(&r.obs, 0), Tensor::stack(&r.act, 0)], -1));
+    let mut next_act: Vec<Tensor> = r.act[1..].iter().map(|t| t.shallow_clone()).collect();
+    next_act.push(r.final_action.shallow_clone());
+    let next_obs = tag(Tensor::cat(&[Tensor::stack(&r.next_obs, 0), Tensor::stack(&next_act, 0)], -1));
+    let terminated = Tensor::stack(&r.terminal, 0).to_kind(Kind::Float);
+    let last = Tensor::zeros([h, n], (Kind::Float, device));
+    let _ = last.get(h - 1).fill_(1.0);
+    let dones = terminated.maximum(&last);
+    let (values, next_values) = tch::no_grad(|| (value.forward(&obs).squeeze_dim(-1), value.forward(&next_obs).squeeze_dim(-1)));
+    let (adv, ret) = ppo::gae(reward, &values, &next_values, &terminated, &dones, gcfg.gamma, gcfg.gae_lambda);
+    // Only steps before a terminal state are the model's experience.
+    let keep = alive.view([-1]).gt(0.5).nonzero().squeeze_dim(-1);
+    let flat = |t: &Tensor| t.reshape([h * n, -1]).index_select(0, &keep);
+    PpoBatch {
+        obs: flat(&obs),
+        actions: flat(&Tensor::stack(&r.y, 0)),
+        log_probs: flat(&Tensor::stack(&r.model_log_prob, 0)).squeeze_dim(-1),
+        advantages: flat(&adv).squeeze_dim(-1),
+        returns: flat(&ret).squeeze_dim(-1),
+        values: flat(&values).squeeze_dim(-1),
+    }
+}
+
+fn cat_batches(parts: &[PpoBatch]) -> PpoBatch {
+    let cat = |f: &dyn Fn(&PpoBatch) -> &Tensor| Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0);
+    PpoBatch { obs: cat(&|b| &b.obs), actions: cat(&|b| &b.actions), log_probs: cat(&|b| &b.log_probs), advantages: cat(&|b| &b.advantages), returns: cat(&|b| &b.returns), values: cat(&|b| &b.values) }
+}
+
+/// Algorithm 2: trains a new candidate model by PPO against the current meta-policy, with the
+/// objective chosen by `cfg.objective`.
 pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, device: Device) -> Result<(GaussianEnsemble, GenerationStats)> {
     let start = Instant::now();
     let model = new_candidate(task, cfg, device)?;
@@ -332,52 +435,62 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, device: Devic
     let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
     let gcfg = &cfg.generator;
     let vvs = tnn::VarStore::new(device);
-    let value: Mlp = ppo::value_net(vvs.root(), o + a, &gcfg.hidden);
+    let value: Mlp = ppo::value_net(vvs.root(), o + a + 1, &gcfg.hidden);
     let mut mopt = tnn::Adam { eps: 1e-5, ..Default::default() }.build(&model.vs, gcfg.lr)?;
     let mut vopt = tnn::Adam { eps: 1e-5, ..Default::default() }.build(&vvs, gcfg.lr)?;
     let mut params = model.vs.trainable_variables();
     params.extend(vvs.trainable_variables());
     let (use_rc, use_re) = match cfg.ablation {
-        Ablation::NoDiversity => (0.0, 1.0),
-        Ablation::NoEligibility => (1.0, 0.0),
-        _ => (1.0, 1.0),
+        Ablation::NoDiversity => (false, true),
+        Ablation::NoEligibility => (true, false),
+        _ => (true, true),
     };
     let n = cfg.generation_rollouts;
     let h = cfg.horizon;
     for epoch in 0..cfg.e_model {
-        let r = rollout(&model, n, sac, task, h, &initial_states(task, cfg, n, device));
-        let mr = model_reward(&model, &r, sac, task, cfg);
-        let reward = -&mr.rc * use_rc + &mr.re * (cfg.lambda * use_re);
-        let alive = Tensor::stack(&r.alive, 0);
-        let obs = Tensor::cat(&[Tensor::stack(&r.obs, 0), Tensor::stack(&r.act, 0)], -1);
-        let mut next_act: Vec<Tensor> = r.act[1..].iter().map(|t| t.shallow_clone()).collect();
-        next_act.push(r.final_action.shallow_clone());
-        let next_obs = Tensor::cat(&[Tensor::stack(&r.next_obs, 0), Tensor::stack(&next_act, 0)], -1);
-        let terminated = Tensor::stack(&r.terminal, 0).to_kind(Kind::Float);
-        let last = Tensor::zeros([h, n], (Kind::Float, device));
-        let _ = last.get(h - 1).fill_(1.0);
-        let dones = terminated.maximum(&last);
-        let (values, next_values) = tch::no_grad(|| (value.forward(&obs).squeeze_dim(-1), value.forward(&next_obs).squeeze_dim(-1)));
-        let (adv, ret) = ppo::gae(&reward, &values, &next_values, &terminated, &dones, gcfg.gamma, gcfg.gae_lambda);
-        // Only steps before a terminal state are the model's experience.
-        let keep = alive.view([-1]).gt(0.5).nonzero().squeeze_dim(-1);
-        let flat = |t: &Tensor| t.reshape([h * n, -1]).index_select(0, &keep);
-        let batch = PpoBatch {
-            obs: flat(&obs),
-            actions: flat(&Tensor::stack(&r.y, 0)),
-            log_probs: flat(&Tensor::stack(&r.model_log_prob, 0)).squeeze_dim(-1),
-            advantages: flat(&adv).squeeze_dim(-1),
-            returns: flat(&ret).squeeze_dim(-1),
-            values: flat(&values).squeeze_dim(-1),
+        let s0 = initial_states(task, cfg, n, device);
+        // Regret: every trajectory from a start shares the model's noise (common random numbers).
+        let noise: Vec<Tensor> = match cfg.objective {
+            Objective::Regret => (0..h).map(|_| Tensor::randn([n, o], (Kind::Float, device))).collect(),
+            Objective::Eq3 => Vec::new(),
         };
+        let r = rollout(&model, n, Behaviour::Policy(sac), task, h, &s0, (!noise.is_empty()).then_some(&noise[..]));
+        let alive = Tensor::stack(&r.alive, 0);
+        let live_n = f64::try_from(alive.sum(Kind::Float))?.max(1.0);
+        let masked_mean = |t: &Tensor| f64::try_from((t * &alive).sum(Kind::Float)).unwrap_or(f64::NAN) / live_n;
+        let mut parts = Vec::new();
+        let (rc_mean, re_mean, reward_mean) = match cfg.objective {
+            Objective::Eq3 => {
+                let mr = model_reward(&model, &r, sac, task, cfg);
+                let reward = -&mr.rc * f64::from(u8::from(use_rc)) + &mr.re * (cfg.lambda * f64::from(u8::from(use_re)));
+                parts.push(model_experience(&r, &reward, 0.0, &value, gcfg));
+                (masked_mean(&mr.rc), masked_mean(&mr.re), masked_mean(&reward))
+            }
+            Objective::Regret => {
+                // N uniform-random trajectories from each start; the best stands for the planner.
+                let np = cfg.planner_trajectories;
+                let rep: Vec<Tensor> = noise.iter().map(|e| e.repeat_interleave_self_int(np, 0, None)).collect();
+                let random = rollout(&model, n * np, Behaviour::Uniform, task, h, &s0.repeat_interleave_self_int(np, 0, None), Some(&rep));
+                let best = random.returns().view([n, np]).argmax(1, false) + Tensor::arange(n, (Kind::Int64, device)) * np;
+                let best = random.select(&best);
+                let (pr, br) = (Tensor::stack(&r.reward, 0), Tensor::stack(&best.reward, 0));
+                if use_rc {
+                    parts.push(model_experience(&r, &-&pr, 0.0, &value, gcfg));
+                }
+                if use_re {
+                    parts.push(model_experience(&best, &(&br * cfg.lambda), 1.0, &value, gcfg));
+                }
+                let (p_ret, b_ret) = (f64::try_from(r.returns().mean(Kind::Float))?, f64::try_from(best.returns().mean(Kind::Float))?);
+                (p_ret, b_ret, cfg.lambda * b_ret - p_ret)
+            }
+        };
+        let batch = cat_batches(&parts);
         let value_fn = |x: &Tensor| value.forward(x);
         let st = ppo::update(&model as &dyn GaussianPolicy, &value_fn, &mut [&mut mopt, &mut vopt], &params, &batch, gcfg);
         if epoch + 1 == cfg.e_model {
-            let live_n = f64::try_from(alive.sum(Kind::Float))?.max(1.0);
-            let masked_mean = |t: &Tensor| f64::try_from((t * &alive).sum(Kind::Float)).unwrap_or(f64::NAN) / live_n;
-            stats.rc_mean = masked_mean(&mr.rc);
-            stats.re_mean = masked_mean(&mr.re);
-            stats.model_reward_mean = masked_mean(&reward);
+            stats.rc_mean = rc_mean;
+            stats.re_mean = re_mean;
+            stats.model_reward_mean = reward_mean;
             stats.policy_reward_in_model = masked_mean(&Tensor::stack(&r.reward, 0));
             stats.ppo = st;
         }
@@ -397,29 +510,36 @@ pub struct PolicyStats {
     pub seconds: f64,
 }
 
+/// Rolls out `n` trajectories of the meta-policy in `candidates` (spread evenly over them, from
+/// rehearsal initial states) and stores each one's steps before termination as an episode in
+/// `buffer`. Returns the mean undiscounted return in each candidate.
+pub fn add_model_rollouts(task: Task, cfg: &RedmConfig, sac: &Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, n: i64, device: Device) -> Vec<f64> {
+    let m = candidates.members;
+    let per_model = (n + m - 1) / m;
+    let r = rollout(candidates, per_model, Behaviour::Policy(sac), task, cfg.horizon, &initial_states(task, cfg, m * per_model, device), None);
+    // [B, H, ·] per trajectory.
+    let bt = |v: &Vec<Tensor>| Tensor::stack(v, 1);
+    let (obs, act, next, rew, term, alive) = (bt(&r.obs), bt(&r.act), bt(&r.next_obs), bt(&r.reward), bt(&r.terminal).to_kind(Kind::Float), bt(&r.alive));
+    let lengths: Vec<i64> = Vec::try_from(alive.sum_dim_intlist(1, false, Kind::Int64)).unwrap_or_default();
+    for (i, &len) in lengths.iter().enumerate() {
+        if len == 0 {
+            continue;
+        }
+        let i = i as i64;
+        let cut = |t: &Tensor| t.get(i).narrow(0, 0, len);
+        buffer.push(&cut(&obs), &cut(&act), &cut(&rew), &cut(&next), &cut(&term), true);
+    }
+    let returns = r.returns().view([m, per_model]).mean_dim(1, false, Kind::Float);
+    Vec::try_from(returns.to_kind(Kind::Double)).unwrap_or_default()
+}
+
 /// Algorithm 3: context-SAC on rollouts in the candidate set, trajectories spread evenly over
 /// the candidates.
 pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, device: Device) -> Result<PolicyStats> {
     let start = Instant::now();
-    let m = candidates.members;
-    let per_model = (cfg.policy_rollouts + m - 1) / m;
     let mut stats = PolicyStats::default();
     for _ in 0..cfg.e_policy {
-        let r = rollout(candidates, per_model, sac, task, cfg.horizon, &initial_states(task, cfg, m * per_model, device));
-        // [B, H, ·] per trajectory; store the steps before termination as one episode.
-        let bt = |v: &Vec<Tensor>| Tensor::stack(v, 1);
-        let (obs, act, next, rew, term, alive) = (bt(&r.obs), bt(&r.act), bt(&r.next_obs), bt(&r.reward), bt(&r.terminal).to_kind(Kind::Float), bt(&r.alive));
-        let lengths: Vec<i64> = Vec::try_from(alive.sum_dim_intlist(1, false, Kind::Int64))?;
-        for (i, &len) in lengths.iter().enumerate() {
-            if len == 0 {
-                continue;
-            }
-            let i = i as i64;
-            let cut = |t: &Tensor| t.get(i).narrow(0, 0, len);
-            buffer.push(&cut(&obs), &cut(&act), &cut(&rew), &cut(&next), &cut(&term), true);
-        }
-        let returns = (rew * &alive).sum_dim_intlist(1, false, Kind::Float).view([m, per_model]).mean_dim(1, false, Kind::Float);
-        stats.return_per_model = Vec::try_from(returns.to_kind(Kind::Double))?;
+        stats.return_per_model = add_model_rollouts(task, cfg, sac, buffer, candidates, cfg.policy_rollouts, device);
         for _ in 0..cfg.sac_updates_per_epoch {
             let st = sac.update(buffer);
             stats.critic_loss = st.critic_loss;
@@ -438,7 +558,7 @@ pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut
 pub fn returns_in_models(models: &GaussianEnsemble, sac: &Sac, task: Task, starts: &Tensor, steps: i64) -> Vec<f64> {
     let m = models.members;
     let n = starts.size()[0];
-    let r = rollout(models, n, sac, task, steps, &starts.repeat([m, 1]));
+    let r = rollout(models, n, Behaviour::Policy(sac), task, steps, &starts.repeat([m, 1]), None);
     let total = (Tensor::stack(&r.reward, 1) * Tensor::stack(&r.alive, 1)).sum_dim_intlist(1, false, Kind::Float);
     Vec::try_from(total.view([m, n]).mean_dim(1, false, Kind::Float).to_kind(Kind::Double)).unwrap_or_default()
 }
@@ -463,13 +583,46 @@ pub fn minimal_model_error(models: &GaussianEnsemble, transitions: &[(Vec<f32>, 
     })
 }
 
+/// Version of the checkpoint layout (`checkpoints/state.json` + safetensors files).
+pub const CHECKPOINT_FORMAT: u32 = 1;
+
 /// Progress of a ReDM run, saved with every checkpoint.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
 pub struct TrainState {
+    pub format: u32,
     /// Iterations completed (candidates in the set).
     pub iterations: usize,
     pub redm_version: String,
     pub seed: u64,
+    /// Hash of the run's resolved config ([`Config::hash`]).
+    pub config_hash: String,
+    /// The architecture keys of the config ([`Config::architecture`]).
+    pub architecture: std::collections::BTreeMap<String, serde_json::Value>,
+}
+
+impl TrainState {
+    fn new(config: &Config) -> TrainState {
+        TrainState { format: CHECKPOINT_FORMAT, iterations: 0, redm_version: env!("CARGO_PKG_VERSION").into(), seed: config.run.seed, config_hash: config.hash(), architecture: config.architecture() }
+    }
+
+    /// Refuses a checkpoint of another format or architecture, naming the differing keys.
+    fn check(&self, config: &Config, path: &Path) -> Result<()> {
+        if self.format != CHECKPOINT_FORMAT {
+            bail!("{}: checkpoint format {} (redm {}), this redm reads format {CHECKPOINT_FORMAT}", path.display(), self.format, self.redm_version);
+        }
+        let now = config.architecture();
+        let keys: std::collections::BTreeSet<&String> = now.keys().chain(self.architecture.keys()).collect();
+        let differ: Vec<String> = keys
+            .into_iter()
+            .filter(|k| now.get(*k) != self.architecture.get(*k))
+            .map(|k| format!("{k} (checkpoint {}, config {})", self.architecture.get(k).map_or("absent".into(), |v| v.to_string()), now.get(k).map_or("absent".into(), |v| v.to_string())))
+            .collect();
+        if !differ.is_empty() {
+            bail!("{}: checkpoint was written with another architecture; differing keys: {}", path.display(), differ.join(", "));
+        }
+        Ok(())
+    }
 }
 
 fn save_checkpoint(dir: &Path, sac: &Sac, models: &[GaussianEnsemble], random_models: &[GaussianEnsemble], state: &TrainState) -> Result<()> {
@@ -499,6 +652,19 @@ fn load_models(dir: &Path, n: usize, task: Task, cfg: &RedmConfig, device: Devic
         .collect()
 }
 
+fn load_state(ck: &Path) -> Result<TrainState> {
+    let path = ck.join("state.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no checkpoint", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a redm train state", path.display()))
+}
+
+/// The candidate set of a ReDM run directory's last checkpoint.
+pub fn load_candidates(run_dir: &Path, config: &Config, device: Device) -> Result<Vec<GaussianEnsemble>> {
+    let ck = run_dir.join("checkpoints");
+    let state = load_state(&ck)?;
+    load_models(&ck.join("models"), state.iterations, config.run.task, &config.redm, device)
+}
+
 /// What `train` returns.
 pub struct Trained {
     pub sac: Sac,
@@ -519,11 +685,13 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     cfg.validate(task)?;
     let mut sac = new_policy(config, device)?;
     let ck = run.path.join("checkpoints");
-    let mut state = TrainState { iterations: 0, redm_version: env!("CARGO_PKG_VERSION").into(), seed: config.run.seed };
+    let mut state = TrainState::new(config);
     let (mut models, mut random_models) = (Vec::new(), Vec::new());
     if resume {
-        let text = std::fs::read_to_string(ck.join("state.json")).with_context(|| format!("{}: no checkpoint to resume from", ck.join("state.json").display()))?;
-        state = serde_json::from_str(&text).with_context(|| format!("{}: not a redm train state", ck.join("state.json").display()))?;
+        state = load_state(&ck)?;
+        state.check(config, &ck.join("state.json"))?;
+        // The iteration in progress when the run died may have logged metrics: drop them.
+        crate::run::prune_metrics(&run.path, "iteration", state.iterations as f64)?;
         sac.load(&ck.join("policy.safetensors"))?;
         models = load_models(&ck.join("models"), state.iterations, task, cfg, device)?;
         random_models = load_models(&ck.join("random_models"), state.iterations, task, cfg, device)?;
@@ -566,6 +734,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         metrics.log("iteration", &rec)?;
         metrics.log("model_returns", &record! {"iteration" => k + 1, "returns" => pol.return_per_model})?;
         state.iterations = k + 1;
+        state.config_hash = config.hash();
         save_checkpoint(&run.path, &sac, &models, &random_models, &state)?;
         bar.inc(1);
     }
@@ -609,11 +778,11 @@ mod tests {
         let live = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 0.0, 1.0, 0.0]);
         // Zero noise: one step from upright stays near upright (IP reward 1), dead rows give 0.
         let eps = [Tensor::zeros([6, 4], (Kind::Float, Device::Cpu))];
-        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Brancher::Uniform, &eps, 0.99)).unwrap();
+        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Behaviour::Uniform, ContextWindow::new(6, 0, 1, Device::Cpu), &eps, 0.99)).unwrap();
         assert_eq!(ret, [1.0, 1.0, 1.0, 0.0, 1.0, 0.0]);
         // A huge shared draw pushes every branch past the angle limit whatever the action: all 0.
         let eps = [Tensor::full([6, 4], 50.0, (Kind::Float, Device::Cpu))];
-        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Brancher::Uniform, &eps, 0.99)).unwrap();
+        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Behaviour::Uniform, ContextWindow::new(6, 0, 1, Device::Cpu), &eps, 0.99)).unwrap();
         assert_eq!(ret, [0.0; 6]);
         // step_with_noise is the mean plus σ ε in the candidate's units.
         let a = Tensor::zeros([6, 1], (Kind::Float, Device::Cpu));

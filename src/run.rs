@@ -188,6 +188,38 @@ impl MetricsWriter {
     }
 }
 
+/// Drops the metric records whose `key` exceeds `max` from `metrics.jsonl` and from every CSV
+/// with a `key` column in `dir` (a resumed run repeats the iteration that was in progress).
+/// Files are replaced atomically.
+pub fn prune_metrics(dir: &Path, key: &str, max: f64) -> Result<()> {
+    let keep = |v: Option<f64>| v.is_none_or(|x| x <= max);
+    let jsonl = dir.join("metrics.jsonl");
+    if let Ok(text) = std::fs::read_to_string(&jsonl) {
+        let kept: String = text
+            .lines()
+            .filter(|l| keep(serde_json::from_str::<Value>(l).ok().and_then(|v| v[key].as_f64())))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        crate::checkpoint::write_atomic(&jsonl, kept.as_bytes())?;
+    }
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry?.path();
+        if path.extension().is_none_or(|e| e != "csv") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let mut lines = text.lines();
+        let Some(header) = lines.next() else { continue };
+        let Some(col) = header.split(',').position(|c| c == key) else { continue };
+        let mut kept = format!("{header}\n");
+        for l in lines.filter(|l| keep(l.split(',').nth(col).and_then(|v| v.parse().ok()))) {
+            kept += &format!("{l}\n");
+        }
+        crate::checkpoint::write_atomic(&path, kept.as_bytes())?;
+    }
+    Ok(())
+}
+
 /// Builds a metrics record: `record!{"step" => 3, "loss" => 0.1}`.
 #[macro_export]
 macro_rules! record {
@@ -236,6 +268,22 @@ mod tests {
         assert_eq!(jsonl.lines().count(), 4);
         assert!(jsonl.lines().nth(1).unwrap().contains("\"extra\":\"x\""));
         assert!(jsonl.lines().nth(2).unwrap().starts_with("{\"stream\":\"eval\""));
+    }
+
+    #[test]
+    fn pruning_drops_records_past_the_checkpoint() {
+        let d = tempfile::tempdir().unwrap();
+        let mut m = MetricsWriter::create(d.path()).unwrap();
+        for i in 1..=3 {
+            m.log("iteration", &record! {"iteration" => i, "x" => i * 10}).unwrap();
+            m.log("eval", &record! {"step" => i}).unwrap();
+        }
+        drop(m);
+        prune_metrics(d.path(), "iteration", 2.0).unwrap();
+        assert_eq!(std::fs::read_to_string(d.path().join("iteration.csv")).unwrap(), "iteration,x\n1,10\n2,20\n");
+        assert_eq!(std::fs::read_to_string(d.path().join("eval.csv")).unwrap(), "step\n1\n2\n3\n");
+        let jsonl = std::fs::read_to_string(d.path().join("metrics.jsonl")).unwrap();
+        assert_eq!(jsonl.lines().count(), 5, "{jsonl}");
     }
 
     #[test]

@@ -104,6 +104,90 @@ fn train_writes_iterations_and_resumes() {
     assert!(text(&o).contains("policy.safetensors"), "{}", text(&o));
 }
 
+/// SIGKILL in the middle of training, then `--resume`: the run completes, every iteration is
+/// logged exactly once, and a resume under another architecture is refused with the keys named.
+#[test]
+fn killed_run_resumes_with_its_history() {
+    let d = tempfile::tempdir().unwrap();
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--seed", "2", "--set", "redm.e_total=4"];
+    args.extend(TINY);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_redm")).args(&args).current_dir(d.path()).spawn().unwrap();
+    let root = d.path().join("runs/inverted-pendulum/redm");
+    let start = std::time::Instant::now();
+    let run = loop {
+        let state = std::fs::read_dir(&root).ok().and_then(|mut e| e.next()).map(|e| e.unwrap().path());
+        if let Some(run) = state.filter(|r| std::fs::read_to_string(r.join("checkpoints/state.json")).is_ok_and(|t| t.contains("\"iterations\": 1"))) {
+            break run;
+        }
+        assert!(start.elapsed().as_secs() < 300, "no checkpoint after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    // Somewhere inside iteration 2.
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be killed");
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    let mut wrong = vec!["train", "--resume", run.to_str().unwrap(), "--set", "sac.hidden=[32,32]"];
+    wrong.extend(TINY);
+    let o = redm(&wrong, d.path());
+    assert!(!o.status.success() && text(&o).contains("sac.hidden"), "{}", text(&o));
+
+    let mut args = vec!["train", "--resume", run.to_str().unwrap()];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let csv = std::fs::read_to_string(run.join("iteration.csv")).unwrap();
+    let iterations: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(iterations, ["1", "2", "3", "4"]);
+    let jsonl = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"iteration\"")).count(), 4);
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("checkpoints/state.json")).unwrap()).unwrap();
+    assert_eq!(state["format"], 1);
+    assert_eq!(state["architecture"]["sac.hidden"], serde_json::json!([256, 256]));
+}
+
+/// `redm finetune` continues SAC on a rehearsed policy with real episodes (mixed with rehearsal
+/// rollouts here), records its parent and exports the result; the quick Figure 3 experiment runs.
+#[test]
+fn finetune_continues_a_rehearsed_policy() {
+    let d = tempfile::tempdir().unwrap();
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--seed", "3", "--set", "redm.e_total=1"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let run = std::fs::read_dir(d.path().join("runs/inverted-pendulum/redm")).unwrap().next().unwrap().unwrap().path();
+    let o = redm(&["finetune", run.to_str().unwrap(), "--param", "1.5", "--episodes", "2", "--set", "finetune.eval_at=[0,2]", "--set", "finetune.updates_per_step=2", "--set", "finetune.model_rollouts_per_episode=4", "--set", "eval.episodes=1", "--quiet"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let ft = std::fs::read_dir(d.path().join("runs/inverted-pendulum/finetune")).unwrap().next().unwrap().unwrap().path();
+    let csv = std::fs::read_to_string(ft.join("finetune.csv")).unwrap();
+    let episodes: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(episodes, ["0", "2"], "{csv}");
+    assert!(std::fs::read_to_string(ft.join("parent.json")).unwrap().contains(run.file_name().unwrap().to_str().unwrap()));
+    assert!(ft.join("export/policy.pt").exists());
+    assert!(ft.join("config.toml").exists() && std::fs::read_to_string(ft.join("config.toml")).unwrap().contains("param = 1.5"));
+    // The weights moved.
+    let cfg = redm::config::Config::load(Some(&run.join("config.toml")), &[]).unwrap();
+    let load = |p: &Path| {
+        let mut sac = redm::rehearsal::new_policy(&cfg, tch::Device::Cpu).unwrap();
+        sac.load(&p.join("checkpoints/policy.safetensors")).unwrap();
+        let win = redm::encoder::ContextWindow::new(1, sac.context_len, 9, tch::Device::Cpu);
+        sac.act(&tch::Tensor::zeros([1, 4], (tch::Kind::Float, tch::Device::Cpu)), Some((&win.window, &win.valid)), true)
+    };
+    let (before, after) = (load(&run), load(&ft));
+    assert!(f64::try_from((before - after).abs().sum(tch::Kind::Float)).unwrap() > 0.0);
+    // Another task than the run's is refused with the run named.
+    let o = redm(&["finetune", run.to_str().unwrap(), "--task", "mountain-car", "--quiet"], d.path());
+    assert!(!o.status.success() && text(&o).contains("inverted-pendulum"), "{}", text(&o));
+
+    let o = redm(&["experiment", "finetune", "--quick", "--from", run.to_str().unwrap(), "--quiet"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let exp = std::fs::read_dir(d.path().join("runs/inverted-pendulum/experiment-finetune")).unwrap().next().unwrap().unwrap().path();
+    let csv = std::fs::read_to_string(exp.join("finetune.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 2 * 3, "{csv}");
+    assert!(exp.join("summary.md").exists() && exp.join("plots/figure3_finetune.png").exists());
+}
+
 #[test]
 fn quick_zero_data_experiment_writes_table_and_figures() {
     let d = tempfile::tempdir().unwrap();

@@ -90,6 +90,8 @@ pub struct Sac {
     alpha_opt: nn::Optimizer,
     target_entropy: f64,
     pub cfg: SacConfig,
+    /// The encoder's architecture (None without context), for exports that rebuild it.
+    pub encoder_cfg: Option<EncoderConfig>,
     pub context_len: i64,
     pub updates: u64,
 }
@@ -128,6 +130,7 @@ impl Sac {
             log_alpha,
             target_entropy: -(act_dim as f64),
             cfg: cfg.clone(),
+            encoder_cfg: encoder.cloned(),
             context_len: encoder.map(|e| e.context_len).unwrap_or(0),
             updates: 0,
         })
