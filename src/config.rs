@@ -3,6 +3,7 @@
 //! `--set section.key=value` overrides applied on top. Errors name the file or override, the key,
 //! and what was expected.
 
+use crate::collect::CollectConfig;
 use crate::dynamics::DynamicsConfig;
 use crate::encoder::EncoderConfig;
 use crate::finetune::FinetuneConfig;
@@ -26,6 +27,7 @@ pub struct Config {
     pub encoder: EncoderConfig,
     pub redm: RedmConfig,
     pub finetune: FinetuneConfig,
+    pub collect: CollectConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -85,6 +87,7 @@ impl Default for Config {
             encoder: EncoderConfig::default(),
             redm: RedmConfig::default(),
             finetune: FinetuneConfig::default(),
+            collect: CollectConfig::default(),
         }
     }
 }
@@ -164,6 +167,7 @@ impl Config {
             bail!("key `eval.episodes`: expected at least 1 episode, got 0");
         }
         self.redm.validate(self.run.task)?;
+        self.collect.validate()?;
         if let Some(p) = self.run.param {
             if !p.is_finite() || p <= 0.0 {
                 bail!("key `run.param`: expected a positive finite value, got {p}");

@@ -82,6 +82,8 @@ fn write_spec(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
         "redm_version": env!("CARGO_PKG_VERSION"),
         "task": task.name(),
         "env_id": task.gym_id(),
+        "param_name": task.param().name,
+        "param_default": task.param().default,
         "inputs": {
             "obs": {"shape": ["B", o], "meaning": "raw observation, no normalisation"},
             "window": {"shape": ["B", k, f], "meaning": "last K transitions before acting, oldest first, right-aligned: [s, a, s' - s]; zeros where empty"},
@@ -99,4 +101,42 @@ fn write_spec(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
         },
     });
     crate::run::write_json(&dir.join("policy.json"), &json)
+}
+
+/// Writes each candidate model as `dir/model_XXX.pt`, a traced module whose
+/// `forward(obs [B, o], act [B, a], noise [B, o])` returns `[B, o + 2]` = `[s' | r | terminal]`:
+/// s' = clip(s + (μ + σ·noise)·scale) to the task's state bounds (noise 0: the mean model), and
+/// the task's reward and terminal function (1.0 / 0.0) on (s, a, s'). The same step as redm's
+/// rehearsal rollouts, so analysis in Python rolls out exactly the models the policy trained on.
+pub fn export_models(models: &mut [crate::dynamics::GaussianEnsemble], task: Task, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    for (i, m) in models.iter_mut().enumerate() {
+        m.vs.freeze();
+        let device = m.vs.device();
+        let inputs = [Tensor::zeros([1, o], (Kind::Float, device)), Tensor::zeros([1, a], (Kind::Float, device)), Tensor::zeros([1, o], (Kind::Float, device))];
+        let (lo, hi) = task.bounds_tensors(device);
+        let traced = tch::no_grad(|| {
+            CModule::create_by_tracing("RedmCandidate", "forward", &inputs, &mut |x: &[Tensor]| {
+                let next = m.step_with_noise(&x[0], &x[1], &x[2]).select(0, 0).clamp_tensor(Some(&lo), Some(&hi));
+                let r = task.reward(&x[0], &x[1], &next).unsqueeze(-1);
+                let done = task.terminal(&next).to_kind(Kind::Float).unsqueeze(-1);
+                vec![Tensor::cat(&[next, r, done], -1)]
+            })
+        });
+        // Saved before unfreezing: the module's constants are these very tensors.
+        let path = dir.join(format!("model_{i:03}.pt"));
+        let saved = traced.with_context(|| format!("tracing candidate {i}")).and_then(|t| t.save(&path).with_context(|| format!("writing {}", path.display())));
+        m.vs.unfreeze();
+        saved?;
+    }
+    let (lo, hi) = task.state_bounds();
+    let json = serde_json::json!({
+        "format": "redm TorchScript candidate models v1",
+        "task": task.name(), "env_id": task.gym_id(), "param_name": task.param().name, "models": models.len(),
+        "inputs": {"obs": ["B", o], "act": ["B", a], "noise": ["B", o]},
+        "output": {"shape": ["B", o + 2], "layout": {"next_obs": [0, o], "reward": [o, o + 1], "terminal": [o + 1, o + 2]}},
+        "state_bounds": {"low": lo, "high": hi},
+    });
+    crate::run::write_json(&dir.join("models.json"), &json)
 }

@@ -11,13 +11,17 @@
 //! - [`checkpoint`]: atomic safetensors checkpoints of several VarStores
 //! - [`rehearsal`]: ReDM — candidate generation (Alg. 2), policy optimisation (Alg. 3), the loop (Alg. 4)
 //! - [`eval`]: policy evaluation in real environments
+//! - [`datasets`]: offline data for ReDM-o — D4RL / Minari readers, D4RL writer, subsets, normalised score
+//! - [`collect`]: `redm collect`, D4RL-style random / medium / medium-replay / expert / medium-expert datasets
 //! - [`experiments`]: `redm experiment NAME`, runs that train for real and write their numbers
 //! - [`export`]: export of the adaptive policy (TorchScript, and safetensors weights for a mirrored `nn.Module`)
 //! - [`bench`]: side-by-side benchmarks against reference implementations
 
 pub mod bench;
 pub mod checkpoint;
+pub mod collect;
 pub mod config;
+pub mod datasets;
 pub mod dynamics;
 pub mod encoder;
 pub mod eval;

@@ -91,16 +91,20 @@ enum Command {
         #[arg(long)]
         episodes: Option<usize>,
     },
-    /// Collect a D4RL-style HDF5 dataset in the real environment.
+    /// Collect a D4RL-style HDF5 dataset in the real environment (sizes and targets: collect.*).
     Collect {
         #[command(flatten)]
         task: TaskArgs,
         /// random, medium, medium-replay, medium-expert or expert.
         #[arg(long, default_value = "random")]
         kind: String,
-        /// Output HDF5 file.
+        /// Output HDF5 file (default: <run dir>/<task>-<kind>.hdf5).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Also write subsets of these many transitions drawn with the seed, e.g. `200,5000`
+        /// (next to the output as <name>-k<K>.hdf5).
+        #[arg(long, value_name = "K,K,...")]
+        subsets: Option<String>,
     },
     /// Reproduce one of the paper's experiments (zero-data, ablation, limited-data, mismatch, finetune).
     Experiment {
@@ -180,8 +184,14 @@ fn overrides(common: &Common, task: Option<&TaskArgs>) -> Vec<Override> {
     o
 }
 
-fn not_yet(what: &str, issue: u32) -> Result<()> {
-    bail!("{what} is not yet implemented (tracked in issue #{issue}); set-up and configuration are done")
+/// Both candidate sets of a run as TorchScript (`export/models`, `export/random_models`).
+fn export_candidates(run_dir: &std::path::Path, config: &Config, device: tch::Device) -> Result<()> {
+    use redm::rehearsal::CandidateSet;
+    for set in [CandidateSet::Generated, CandidateSet::Random] {
+        let mut models = redm::rehearsal::load_candidates(run_dir, config, set, device)?;
+        redm::export::export_models(&mut models, config.run.task, &run_dir.join("export").join(set.dir_name()))?;
+    }
+    Ok(())
 }
 
 fn main() {
@@ -304,6 +314,7 @@ fn real_main(cli: Cli) -> Result<()> {
             let t0 = std::time::Instant::now();
             let mut trained = redm::rehearsal::train(&config, dir, resuming, device)?;
             redm::export::export_policy(&mut trained.sac, config.run.task, &trained.run.path.join("export"))?;
+            export_candidates(&trained.run.path, &config, device)?;
             println!("trained {} candidate models in {:.0} s; run directory {} (TorchScript policy in export/)", trained.models.len(), t0.elapsed().as_secs_f64(), trained.run.path.display());
             Ok(())
         }
@@ -314,7 +325,8 @@ fn real_main(cli: Cli) -> Result<()> {
             sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
             let out = run_dir.join("export");
             redm::export::export_policy(&mut sac, cfg.run.task, &out)?;
-            println!("wrote {} and {}", out.join("policy.pt").display(), out.join("policy.json").display());
+            export_candidates(&run_dir, &cfg, device)?;
+            println!("wrote {} and {}, and the candidate models in {}", out.join("policy.pt").display(), out.join("policy.json").display(), out.join("models").display());
             Ok(())
         }
         Command::Finetune { run_dir, .. } => {
@@ -326,7 +338,7 @@ fn real_main(cli: Cli) -> Result<()> {
             let mut sac = redm::rehearsal::new_policy(&config, device)?;
             sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
             let models = if config.finetune.model_rollouts_per_episode > 0 {
-                let set = redm::rehearsal::load_candidates(&run_dir, &config, device)?;
+                let set = redm::rehearsal::load_candidates(&run_dir, &config, redm::rehearsal::CandidateSet::Generated, device)?;
                 Some(redm::dynamics::GaussianEnsemble::stack(&set.iter().collect::<Vec<_>>())?)
             } else {
                 None
@@ -342,7 +354,32 @@ fn real_main(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Collect { .. } => not_yet("dataset collection", 5),
+        Command::Collect { kind, out, subsets, .. } => {
+            let kind: redm::collect::Kind = kind.parse()?;
+            let subsets = match subsets {
+                None => vec![],
+                Some(list) => list
+                    .split(',')
+                    .map(|k| k.trim().parse::<usize>().map_err(|e| anyhow::anyhow!("--subsets {list}: `{k}` is not a transition count: {e}")))
+                    .collect::<Result<Vec<_>>>()?,
+            };
+            run::seed_everything(config.run.seed);
+            let c = redm::collect::collect(&config, kind, out.as_deref(), &subsets, device)?;
+            let m = &c.data.metadata;
+            println!(
+                "{} {kind} dataset: {} transitions, {} episodes, behaviour return {}; written to {}",
+                config.run.task,
+                c.data.len(),
+                c.data.episode_starts.len(),
+                m.get("policy_return").or_else(|| m.get("medium_policy_return")).map(|v| v.to_string()).unwrap_or_else(|| "n/a".into()),
+                c.file.display()
+            );
+            for p in &c.subsets {
+                println!("  subset {}", p.display());
+            }
+            println!("run directory {}", c.run.path.display());
+            Ok(())
+        }
         Command::Experiment { name, seeds, steps, eval_every, quick, from, .. } => {
             let seeds = seeds
                 .split(',')

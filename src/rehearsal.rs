@@ -658,11 +658,29 @@ fn load_state(ck: &Path) -> Result<TrainState> {
     serde_json::from_str(&text).with_context(|| format!("{}: not a redm train state", path.display()))
 }
 
-/// The candidate set of a ReDM run directory's last checkpoint.
-pub fn load_candidates(run_dir: &Path, config: &Config, device: Device) -> Result<Vec<GaussianEnsemble>> {
+/// Which candidate set of a run.
+#[derive(Clone, Copy, Debug)]
+pub enum CandidateSet {
+    /// The generated candidates (`checkpoints/models`).
+    Generated,
+    /// M^random of the same size (`checkpoints/random_models`).
+    Random,
+}
+
+impl CandidateSet {
+    pub fn dir_name(self) -> &'static str {
+        match self {
+            CandidateSet::Generated => "models",
+            CandidateSet::Random => "random_models",
+        }
+    }
+}
+
+/// A candidate set of a ReDM run directory's last checkpoint.
+pub fn load_candidates(run_dir: &Path, config: &Config, set: CandidateSet, device: Device) -> Result<Vec<GaussianEnsemble>> {
     let ck = run_dir.join("checkpoints");
     let state = load_state(&ck)?;
-    load_models(&ck.join("models"), state.iterations, config.run.task, &config.redm, device)
+    load_models(&ck.join(set.dir_name()), state.iterations, config.run.task, &config.redm, device)
 }
 
 /// What `train` returns.

@@ -234,7 +234,8 @@ impl Task {
                 let cos12 = &c1 * &c2 - &s1 * &s2;
                 (-c1 - cos12).gt(1.0)
             }
-            Task::HalfCheetah => Tensor::zeros([s_next.size()[0]], (Kind::Bool, s_next.device())),
+            // zeros_like keeps the batch size symbolic when traced (exported candidate models).
+            Task::HalfCheetah => col(0).zeros_like().to_kind(Kind::Bool),
             Task::Hopper => {
                 // is_healthy: all(-100 < qpos[2:], qvel < 100), z > 0.7, |angle| < 0.2; obs[1:] is
                 // qpos[2:] and qvel (clipped to +-10 by gymnasium, so the state range rarely binds).
@@ -264,12 +265,17 @@ impl Task {
         self.clip_to_bounds(&s)
     }
 
+    /// [`Task::state_bounds`] as float tensors on `device`. Tracing records a tensor made from a
+    /// slice as `zeros`, so traced code must take these from outside the trace.
+    pub fn bounds_tensors(self, device: Device) -> (Tensor, Tensor) {
+        let (lo, hi) = self.state_bounds();
+        let t = |v: &[f64]| Tensor::from_slice(v).to_kind(Kind::Float).to_device(device);
+        (t(&lo), t(&hi))
+    }
+
     /// Clips states to [`Task::state_bounds`].
     pub fn clip_to_bounds(self, s: &Tensor) -> Tensor {
-        let (lo, hi) = self.state_bounds();
-        let device = s.device();
-        let lo = Tensor::from_slice(&lo).to_kind(Kind::Float).to_device(device);
-        let hi = Tensor::from_slice(&hi).to_kind(Kind::Float).to_device(device);
+        let (lo, hi) = self.bounds_tensors(s.device());
         s.clamp_tensor(Some(&lo), Some(&hi))
     }
 }

@@ -76,7 +76,7 @@ fn train_writes_iterations_and_resumes() {
     std::fs::write(d.path().join("in.json"), inputs.to_string()).unwrap();
     let python = redm::gym::venv_python().unwrap();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/redm_policy.py");
-    let out = Command::new(python).args([script, run.join("export").to_str().unwrap(), "in.json", "out.json"]).current_dir(d.path()).output().unwrap();
+    let out = Command::new(&python).args([script, run.join("export").to_str().unwrap(), "in.json", "out.json"]).current_dir(d.path()).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let py: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.path().join("out.json")).unwrap()).unwrap();
     let py_actions: Vec<f64> = py["output"].as_array().unwrap().iter().map(|row| row[0].as_f64().unwrap()).collect();
@@ -94,6 +94,36 @@ fn train_writes_iterations_and_resumes() {
         returns.push(json["result"]["returns"].clone());
     }
     assert_eq!(returns[0], returns[1]);
+
+    // A Python rollout of the export (scripts/analysis.py) gets the same returns on the same seeds.
+    let o = Command::new(&python).args([concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/analysis.py"), "returns", run.join("export").to_str().unwrap(), "--episodes", "2", "--seed", "5", "--out", "py_returns.json"]).current_dir(d.path()).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let py: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.path().join("py_returns.json")).unwrap()).unwrap();
+    assert_eq!(py["returns"], returns[0]);
+
+    // Candidate models leave as TorchScript too: the module steps exactly like the Rust model.
+    for set in ["models", "random_models"] {
+        for i in 0..2 {
+            assert!(run.join(format!("export/{set}/model_00{i}.pt")).exists(), "{set} {i}");
+        }
+    }
+    let models = redm::rehearsal::load_candidates(run, &cfg, redm::rehearsal::CandidateSet::Generated, tch::Device::Cpu).unwrap();
+    let module = tch::CModule::load(run.join("export/models/model_001.pt")).unwrap();
+    let (s, a, eps) = (tch::Tensor::randn([6, 4], (tch::Kind::Float, tch::Device::Cpu)) * 0.1, tch::Tensor::randn([6, 1], (tch::Kind::Float, tch::Device::Cpu)), tch::Tensor::randn([6, 4], (tch::Kind::Float, tch::Device::Cpu)));
+    let out = tch::no_grad(|| module.forward_ts(&[&s, &a, &eps]).unwrap());
+    let task = redm::tasks::Task::InvertedPendulum;
+    let next = tch::no_grad(|| task.clip_to_bounds(&models[1].step_with_noise(&s, &a, &eps).select(0, 0)));
+    assert!(bool::try_from(out.narrow(1, 0, 4).allclose(&next, 1e-6, 1e-6, false)).unwrap());
+    let done = task.terminal(&next).to_kind(tch::Kind::Float);
+    assert!(bool::try_from(out.select(1, 5).eq_tensor(&done).all()).unwrap());
+    assert!(bool::try_from(out.select(1, 4).eq_tensor(&task.reward(&s, &a, &next)).all()).unwrap());
+
+    // Figures 4 and 5 from the exports.
+    let o = Command::new(&python).args([concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/analysis.py"), "figures", run.to_str().unwrap(), "--steps", "15"]).current_dir(d.path()).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    for f in ["plots/figure4_rollouts.png", "plots/figure5_tsne.png", "plots/analysis.json"] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
 
     // A corrupt checkpoint is refused with its name, never restarted from scratch.
     std::fs::write(run.join("checkpoints/policy.safetensors"), b"not a checkpoint").unwrap();

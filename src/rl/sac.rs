@@ -10,8 +10,8 @@
 
 use crate::checkpoint;
 use crate::encoder::{ContextEncoder, EncoderConfig};
-use crate::eval::{evaluate, ContextActor};
-use crate::gym::{Env, GymEnv};
+use crate::eval::{evaluate, ContextActor, EvalResult};
+use crate::gym::{Env, GymEnv, Step};
 use crate::nn::{polyak_update, TanhGaussianActor, TwinQ};
 use crate::record;
 use crate::rl::buffer::{Batch, ReplayBuffer};
@@ -248,10 +248,31 @@ impl Sac {
     }
 }
 
+/// What [`train_online_with`] reports as it goes: dataset collection records the training steps
+/// (D4RL's medium-replay) and stops at a target return (medium); plain training observes nothing.
+pub trait OnlineObserver {
+    /// After every env step: the observation acted on, the action taken and the outcome.
+    fn step(&mut self, _obs: &[f32], _action: &[f32], _step: &Step) -> Result<()> {
+        Ok(())
+    }
+    /// After every evaluation of the deterministic policy; `true` stops training there.
+    fn evaluated(&mut self, _sac: &Sac, _env_step: i64, _result: &EvalResult) -> Result<bool> {
+        Ok(false)
+    }
+}
+
+impl OnlineObserver for () {}
+
 /// Online SAC through the bridge (CleanRL's loop: uniform random actions for `learning_starts`
 /// steps, then one update per env step). Evaluates the deterministic policy every `eval_every`
 /// steps, writes metrics as it goes and the final checkpoint to `checkpoints/sac.safetensors`.
 pub fn train_online(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir) -> Result<(Sac, OnlineReport)> {
+    train_online_with(spec, cfg, run, &mut ())
+}
+
+/// [`train_online`] with an observer that sees every step and may stop training at an evaluation
+/// (the report and the checkpoint then describe the policy at that evaluation).
+pub fn train_online_with(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir, observer: &mut dyn OnlineObserver) -> Result<(Sac, OnlineReport)> {
     let task = spec.task;
     let mut env = GymEnv::for_task(task, spec.param)?;
     let mut eval_env = GymEnv::for_task(task, spec.param)?;
@@ -276,6 +297,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir) -> Result<
             Vec::try_from(sac.act(&row(&obs), None, false).view([-1]))?
         };
         let st = env.step(&action)?;
+        observer.step(&obs, &action, &st)?;
         report.env_steps = step;
         buffer.push(&row(&obs), &row(&action), &Tensor::from_slice(&[st.reward as f32]), &row(&st.obs), &Tensor::from_slice(&[st.terminated as i32 as f32]), st.done());
         ep_ret += st.reward;
@@ -298,6 +320,9 @@ pub fn train_online(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir) -> Result<
             let res = evaluate(&mut eval_env, &mut ContextActor::new(&sac, task, spec.device), spec.eval_episodes, spec.seed + 10_000)?;
             log_eval(&mut metrics, &mut report, &res, spec.threshold, start, sac.updates as usize)?;
             metrics.log("train", &record! {"env_step" => step, "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "actor_loss" => last.actor_loss, "alpha" => last.alpha, "entropy" => last.entropy})?;
+            if observer.evaluated(&sac, step, &res)? {
+                break;
+            }
         }
         bar.inc(1);
     }
