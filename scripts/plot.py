@@ -1,6 +1,6 @@
 """Draws a PNG line plot from a JSON spec (used by redm for learning curves and error curves).
 
-Spec: {"title": str, "xlabel": str, "ylabel": str, "logy": bool (optional),
+Spec: {"title": str, "xlabel": str, "ylabel": str, "logx": bool (optional), "logy": bool (optional),
        "series": [{"label": str, "x": [...], "y": [...], "yerr": [...] (optional)}]}
 Usage: python scripts/plot.py SPEC.json OUT.png
 """
@@ -25,6 +25,8 @@ def main():
             lo = [y - e for y, e in zip(s["y"], s["yerr"])]
             hi = [y + e for y, e in zip(s["y"], s["yerr"])]
             ax.fill_between(s["x"], lo, hi, color=line.get_color(), alpha=0.2)
+    if spec.get("logx"):
+        ax.set_xscale("log")
     if spec.get("logy"):
         ax.set_yscale("log")
     ax.set_title(spec.get("title", ""))

@@ -7,9 +7,11 @@ use crate::collect::CollectConfig;
 use crate::dynamics::DynamicsConfig;
 use crate::encoder::EncoderConfig;
 use crate::finetune::FinetuneConfig;
+use crate::offline::OfflineConfig;
 use crate::rehearsal::RedmConfig;
 use crate::rl::ppo::PpoConfig;
 use crate::rl::sac::SacConfig;
+use crate::rl::td3bc::Td3BcConfig;
 use crate::tasks::Task;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -28,6 +30,8 @@ pub struct Config {
     pub redm: RedmConfig,
     pub finetune: FinetuneConfig,
     pub collect: CollectConfig,
+    pub td3bc: Td3BcConfig,
+    pub offline: OfflineConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -87,7 +91,9 @@ impl Default for Config {
             encoder: EncoderConfig::default(),
             redm: RedmConfig::default(),
             finetune: FinetuneConfig::default(),
+            offline: OfflineConfig::default(),
             collect: CollectConfig::default(),
+            td3bc: Td3BcConfig::default(),
         }
     }
 }
@@ -133,7 +139,9 @@ impl Config {
             Task::InvertedPendulum => ("configs/inverted_pendulum.toml", include_str!("../configs/inverted_pendulum.toml")),
             Task::MountainCar => ("configs/mountain_car.toml", include_str!("../configs/mountain_car.toml")),
             Task::Acrobot => ("configs/acrobot.toml", include_str!("../configs/acrobot.toml")),
-            other => bail!("no shipped zero-data config for {other}"),
+            Task::HalfCheetah => ("configs/halfcheetah.toml", include_str!("../configs/halfcheetah.toml")),
+            Task::Hopper => ("configs/hopper.toml", include_str!("../configs/hopper.toml")),
+            Task::Walker2d => ("configs/walker2d.toml", include_str!("../configs/walker2d.toml")),
         };
         Config::from_toml(text, &format!("config file {name}"), overrides)
     }
@@ -167,6 +175,15 @@ impl Config {
             bail!("key `eval.episodes`: expected at least 1 episode, got 0");
         }
         self.redm.validate(self.run.task)?;
+        let o = &self.offline;
+        if !(0.0..=1.0).contains(&o.real_ratio) {
+            bail!("key `offline.real_ratio`: expected a fraction in [0, 1], got {}", o.real_ratio);
+        }
+        for (k, v) in [("rollout_horizon", o.rollout_horizon), ("rollout_batch", o.rollout_batch), ("model_buffer", o.model_buffer)] {
+            if v < 1 {
+                bail!("key `offline.{k}`: expected at least 1, got {v}");
+            }
+        }
         self.collect.validate()?;
         if let Some(p) = self.run.param {
             if !p.is_finite() || p <= 0.0 {
@@ -248,10 +265,13 @@ mod tests {
 
     #[test]
     fn shipped_task_configs_parse() {
-        for t in [Task::InvertedPendulum, Task::MountainCar, Task::Acrobot] {
+        for t in Task::ALL {
             assert_eq!(Config::shipped(t, &[]).unwrap().run.task, t);
         }
-        assert!(Config::shipped(Task::Hopper, &[]).is_err());
+        // The locomotion configs carry Table 3's ReDM-o settings.
+        let h = Config::shipped(Task::Hopper, &[]).unwrap();
+        assert_eq!((h.redm.lambda, h.redm.e_model, h.offline.alpha_star, h.offline.penalty), (0.1, 5, 0.01, 0.25));
+        assert_eq!(Config::shipped(Task::Walker2d, &[]).unwrap().offline.rollout_horizon, 10);
     }
 
     #[test]

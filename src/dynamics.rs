@@ -147,9 +147,10 @@ impl GaussianEnsemble {
         let vs = nn::VarStore::new(first.vs.device());
         let root = vs.root();
         let members: i64 = models.iter().map(|m| m.members).sum();
-        // Per-member copies of a per-model tensor: [E_m, 1, d] for each model, concatenated.
+        // Per-member copies of a per-model tensor: [E_m, 1, d] for each model, concatenated (a
+        // stacked or selected model already holds one row per member).
         let per_member = |f: &dyn Fn(&GaussianEnsemble) -> Tensor| {
-            let parts: Vec<Tensor> = models.iter().map(|m| f(m).reshape([1, 1, -1]).expand([m.members, 1, -1], false)).collect();
+            let parts: Vec<Tensor> = models.iter().map(|m| { let t = f(m); if t.dim() == 3 { t } else { t.reshape([1, 1, -1]).expand([m.members, 1, -1], false) } }).collect();
             Tensor::cat(&parts, 0).detach().copy()
         };
         let cat = |f: &dyn Fn(&GaussianEnsemble) -> Tensor| Tensor::cat(&models.iter().map(|m| f(m)).collect::<Vec<_>>(), 0).detach().copy();
@@ -191,6 +192,47 @@ impl GaussianEnsemble {
         tch::no_grad(|| {
             let _ = self.target_scale.copy_(scale);
         });
+    }
+
+    /// An independent copy holding only the members `idx` (e.g. the elites as a candidate set).
+    pub fn select(&self, idx: &[i64]) -> Result<GaussianEnsemble> {
+        if idx.is_empty() || idx.iter().any(|&i| i < 0 || i >= self.members) {
+            bail!("members {idx:?} out of range for an ensemble of {}", self.members);
+        }
+        // Stacking a single ensemble makes every per-member tensor [E, 1, d].
+        let full = GaussianEnsemble::stack(&[self])?;
+        let i = Tensor::from_slice(idx).to_device(self.vs.device());
+        tch::no_grad(|| -> Result<GaussianEnsemble> {
+            let pick = |t: &Tensor| t.index_select(0, &i);
+            let vs = nn::VarStore::new(self.vs.device());
+            let root = vs.root();
+            let n = full.layers.len();
+            let layers = full
+                .layers
+                .iter()
+                .enumerate()
+                .map(|(k, l)| {
+                    let p = if k + 1 == n { &root / "output_layer" } else { &root / "backbones" / k };
+                    EnsembleLinear { weight: p.var_copy("weight", &pick(&l.weight)), bias: p.var_copy("bias", &pick(&l.bias)) }
+                })
+                .collect();
+            let var = |name: &str, t: &Tensor| root.var_copy(name, &pick(t));
+            Ok(GaussianEnsemble {
+                layers,
+                max_logvar: var("max_logvar", &full.max_logvar),
+                min_logvar: var("min_logvar", &full.min_logvar),
+                scaler_mu: var("scaler_mu", &full.scaler_mu),
+                scaler_std: var("scaler_std", &full.scaler_std),
+                target_scale: var("target_scale", &full.target_scale),
+                elite_mask: root.var_copy("elite_mask", &Tensor::ones([idx.len() as i64], (Kind::Float, self.vs.device()))),
+                obs_dim: self.obs_dim,
+                act_dim: self.act_dim,
+                members: idx.len() as i64,
+                predict_reward: self.predict_reward,
+                weight_decay: self.weight_decay.clone(),
+                vs,
+            })
+        })
     }
 
     /// Sets the (learnable) upper bound of the output std, in output units, for every member.
@@ -418,6 +460,26 @@ mod tests {
     use crate::rl::ppo::{self, PpoBatch, PpoConfig};
     use tch::nn::Module;
     use rand::SeedableRng;
+
+    #[test]
+    fn selected_members_predict_like_the_originals() {
+        let mut m = GaussianEnsemble::new(3, 1, &small_cfg(), Device::Cpu).unwrap();
+        m.set_scaler(&Tensor::from_slice(&[0.5f32, -1.0, 2.0, 0.0]), &Tensor::from_slice(&[2.0f32, 1.0, 0.5, 3.0]));
+        let (s, a) = (Tensor::randn([5, 3], (Kind::Float, Device::Cpu)), Tensor::randn([5, 1], (Kind::Float, Device::Cpu)));
+        let (mean, logvar) = m.forward(&s, &a);
+        let sub = m.select(&[2, 0]).unwrap();
+        assert_eq!(sub.members, 2);
+        let (m2, l2) = sub.forward(&s, &a);
+        let want = Tensor::from_slice(&[2i64, 0]);
+        assert!(bool::try_from(m2.allclose(&mean.index_select(0, &want), 1e-6, 1e-6, false)).unwrap());
+        assert!(bool::try_from(l2.allclose(&logvar.index_select(0, &want), 1e-6, 1e-6, false)).unwrap());
+        assert!(m.select(&[3]).is_err());
+        // A selection stacks with other models like any model.
+        let st = GaussianEnsemble::stack(&[&sub, &m]).unwrap();
+        let (m3, _) = st.forward(&s, &a);
+        assert!(bool::try_from(m3.narrow(0, 0, 2).allclose(&m2, 1e-6, 1e-6, false)).unwrap());
+        assert!(bool::try_from(m3.narrow(0, 2, 3).allclose(&mean, 1e-6, 1e-6, false)).unwrap());
+    }
 
     fn small_cfg() -> DynamicsConfig {
         DynamicsConfig { members: 3, elites: 2, hidden: vec![32, 32], weight_decay: vec![2.5e-5, 5e-5, 1e-4], predict_reward: true, max_epochs: 60, ..DynamicsConfig::default() }

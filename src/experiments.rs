@@ -39,7 +39,7 @@ pub fn run(name: &str, config: &Config, overrides: &[Override], args: &Experimen
         "dynamics-fit" => dynamics_fit(config, args, device),
         "zero-data" => zero_data(config, overrides, args, device),
         "ablation" => ablation(config, overrides, args, device),
-        "limited-data" | "mismatch" => bail!("experiment `{name}` is not yet implemented (issue #5)"),
+        "limited-data" | "mismatch" => offline_experiment(name, config, overrides, args, device),
         "finetune" => finetune_experiment(config, overrides, args, device),
         other => bail!("unknown experiment `{other}`; expected one of {}", NAMES.join(", ")),
     }
@@ -145,7 +145,7 @@ fn online(name: &str, config: &Config, args: &ExperimentArgs, device: Device) ->
     if name == "sac-online" && !args.quick {
         // The same SAC update in eager PyTorch, timed in this run (same sizes and threads).
         let rates = crate::bench::measure_sac_update(300, 3, device)?;
-        md += &format!("\nSAC update speed measured in this run against eager PyTorch (`scripts/bench/sac_update.py`):\n\n{}\n|---|---|---|---|---|\n{}\n", crate::bench::SacUpdateRates::MARKDOWN_HEADER, rates.markdown_row());
+        md += &format!("\nSAC update speed measured in this run against eager PyTorch (`scripts/bench/sac_update.py`):\n\n{}", crate::bench::markdown_table(&[rates], tch::get_num_threads() as usize));
     }
     write_json(&exp.path.join("summary.json"), &json!({"experiment": name, "task": task.name(), "env_steps": total, "seeds": args.seeds, "runs": rows.iter().map(|(s, r)| json!({"seed": s, "report": r})).collect::<Vec<_>>()}))?;
     std::fs::write(exp.path.join("summary.md"), &md)?;
@@ -300,17 +300,22 @@ fn eval_random(task: Task, param: f64, episodes: usize, seed: u64) -> Result<Eva
     evaluate(&mut env, &mut policy, episodes, seed)
 }
 
-/// Per-iteration metric of a ReDM run's iteration.csv / metrics.jsonl.
-fn iteration_series(dir: &Path, key: &str) -> Result<Vec<f64>> {
+/// One metric of a run's `stream` records in metrics.jsonl (records without it are skipped).
+fn stream_series(dir: &Path, stream: &str, key: &str) -> Result<Vec<f64>> {
     let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
     let mut out = Vec::new();
     for line in text.lines() {
         let v: serde_json::Value = serde_json::from_str(line)?;
-        if v["stream"] == "iteration" {
+        if v["stream"] == stream && !v[key].is_null() {
             out.push(v[key].as_f64().unwrap_or(f64::NAN));
         }
     }
     Ok(out)
+}
+
+/// Per-iteration metric of a ReDM run.
+fn iteration_series(dir: &Path, key: &str) -> Result<Vec<f64>> {
+    stream_series(dir, "iteration", key)
 }
 
 fn mean_over(series: &[Vec<f64>]) -> Vec<f64> {
@@ -544,6 +549,136 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     std::fs::write(exp.path.join("finetune.csv"), &csv)?;
     std::fs::write(exp.path.join("summary.md"), &md)?;
     plot(&json!({"title": format!("Figure 3: fine-tuning on {}", task.gym_id()), "xlabel": "real episodes", "ylabel": "return", "series": series}), &exp.path.join("plots/figure3_finetune.png"))?;
+    println!("{md}\nwritten to {}", exp.path.display());
+    Ok(())
+}
+
+/// The offline tables of paper Section 4.3, one mechanism for both:
+/// - `limited-data` (Table 1 / 4): HalfCheetah and Hopper random data cut to 200 and 5000
+///   transitions; ReDM-o, MAPLE, MOPO, TD3+BC; evaluated in the data's own env.
+/// - `mismatch` (Table 5): random and medium data from gravity 1.0, evaluated at gravity 0.5, 1.0
+///   and 1.5; matched (1.0) and mismatched (0.5, 1.5) averages.
+/// Datasets are made by `redm collect` inside the experiment (D4RL cannot be downloaded here).
+/// Normalised scores use D4RL's reference returns.
+fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
+    use crate::collect::{self, Kind as DataKind};
+    let limited = name == "limited-data";
+    let tasks: Vec<Task> = if args.task_given { vec![config.run.task] } else { vec![Task::HalfCheetah, Task::Hopper] };
+    let (kinds, sizes, eval_params): (Vec<DataKind>, Vec<usize>, Vec<f64>) = if limited {
+        (vec![DataKind::Random], if args.quick { vec![200] } else { vec![200, 5000] }, vec![1.0])
+    } else {
+        (if args.quick { vec![DataKind::Random] } else { vec![DataKind::Random, DataKind::Medium] }, vec![0], if args.quick { vec![1.0, 1.5] } else { vec![0.5, 1.0, 1.5] })
+    };
+    let algos = ["redm-o", "maple", "mopo", "td3bc"];
+    let mut exp_cfg = config.clone();
+    exp_cfg.run.task = tasks[0];
+    exp_cfg.run.seed = args.seeds[0];
+    let exp = RunDir::create(&exp_cfg, &format!("experiment-{name}"))?;
+    let quick_ov: Vec<Override> = if args.quick {
+        ["collect.size=2000", "collect.medium_max_steps=2000", "collect.eval_every=1000", "sac.learning_starts=500", "offline.epochs=2", "offline.sac_updates_per_epoch=10", "offline.eval_every=2", "offline.generation_interval=2", "offline.planner_steps=100", "offline.pretrain_epochs=1", "offline.rollout_batch=32", "dynamics.max_epochs=3", "redm.e_model=1", "redm.generation_rollouts=4", "redm.planner_trajectories=4", "redm.horizon=5", "offline.rollout_horizon=5", "eval.episodes=1"]
+            .iter()
+            .map(|s| Override::set(s))
+            .collect()
+    } else {
+        vec![]
+    };
+    let mut csv = String::from("task,data,size,algo,eval_param,score_mean,score_std,return_mean,seeds\n");
+    let mut md = format!("| data | algorithm | {} |\n|---|---|{}\n", eval_params.iter().map(|p| format!("gravity {p}")).collect::<Vec<_>>().join(" | ") + if limited { "" } else { " | matched | mismatched" }, "---|".repeat(eval_params.len() + if limited { 0 } else { 2 }));
+    let start = Instant::now();
+    let mut figures: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
+    for &task in &tasks {
+        let mut base: Vec<Override> = quick_ov.clone();
+        base.extend(overrides.iter().filter(|o| !o.assignment.starts_with("run.task=")).cloned());
+        for &kind in &kinds {
+            // One dataset per task and kind (gravity 1.0, seed of the first run), cut to each size.
+            let mut dcfg = Config::shipped(task, &base)?;
+            dcfg.run.seed = args.seeds[0];
+            dcfg.run.param = Some(1.0);
+            dcfg.run.runs_dir = exp.path.join("data");
+            let file = exp.path.join("data").join(format!("{}-{kind}.hdf5", task.name()));
+            std::fs::create_dir_all(exp.path.join("data"))?;
+            let collected = collect::collect(&dcfg, kind, Some(&file), &sizes.iter().copied().filter(|&k| k > 0).collect::<Vec<_>>(), device)?;
+            for &size in &sizes {
+                let path = if size > 0 { collect::subset_path(&collected.file, size) } else { collected.file.clone() };
+                let label = format!("{}-{kind}{}", task.name(), if size > 0 { format!("-{size}") } else { String::new() });
+                for algo in algos {
+                    // scores[param][seed]
+                    let mut curves: Vec<Vec<f64>> = Vec::new();
+                    let mut scores: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];
+                    let mut returns: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];
+                    for &seed in &args.seeds {
+                        let mut ov = base.clone();
+                        ov.push(Override::flag("seed", "run.seed", seed as i64));
+                        ov.push(Override::flag("dataset", "offline.dataset", path.to_string_lossy().as_ref()));
+                        ov.push(Override::flag("param", "run.param", 1.0));
+                        if algo != "td3bc" {
+                            ov.push(Override::flag("algo", "offline.algo", algo));
+                        }
+                        let cfg = Config::shipped(task, &ov)?;
+                        run::seed_everything(seed);
+                        let dir = exp.child(&format!("{label}/{algo}/seed_{seed}"))?;
+                        std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
+                        let episodes = cfg.eval.episodes;
+                        let eval_at = |actor: &mut dyn crate::eval::Actor, param: f64| -> Result<f64> {
+                            let mut env = GymEnv::for_task(task, Some(param))?;
+                            Ok(evaluate(&mut env, actor, episodes, seed + 20_000)?.mean)
+                        };
+                        let rets: Vec<f64> = if algo == "td3bc" {
+                            let data = crate::offline::load_dataset(&cfg.offline, task)?.tensors(device);
+                            let steps = (cfg.offline.epochs * cfg.offline.sac_updates_per_epoch) as i64;
+                            let (td3, _) = crate::rl::td3bc::train_offline(&data, task.action_bound(), &cfg.td3bc, steps, None, &dir)?;
+                            eval_params.iter().map(|&p| eval_at(&mut crate::rl::td3bc::Td3BcActor(&td3), p)).collect::<Result<_>>()?
+                        } else {
+                            let res = crate::offline::train(&cfg, dir, device)?;
+                            curves.push(stream_series(&res.run.path, "epoch", "real_return_mean")?);
+                            eval_params.iter().map(|&p| eval_at(&mut ContextActor::new(&res.sac, task, device), p)).collect::<Result<_>>()?
+                        };
+                        for (i, r) in rets.iter().enumerate() {
+                            returns[i].push(*r);
+                            scores[i].push(crate::datasets::normalized_score(task.name(), *r).unwrap_or(f64::NAN));
+                        }
+                        eprintln!("{name} {label} {algo} seed {seed}: returns {rets:?} ({:.0} s so far)", start.elapsed().as_secs_f64());
+                    }
+                    if !curves.is_empty() {
+                        let every = Config::shipped(task, &base)?.offline.eval_every.max(1);
+                        let y = mean_over(&curves);
+                        figures.entry(label.clone()).or_insert_with(Vec::new).push(json!({"label": algo, "x": (1..=y.len()).map(|i| i * every).collect::<Vec<_>>(), "y": y}));
+                    }
+                    let mut cells = Vec::new();
+                    for (i, &p) in eval_params.iter().enumerate() {
+                        let (m, sd) = mean_std(&scores[i]);
+                        cells.push(format!("{m:.1} ± {sd:.1}"));
+                        csv += &format!("{},{kind},{size},{algo},{p},{m},{sd},{},{}\n", task.name(), mean_std(&returns[i]).0, args.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(";"));
+                    }
+                    if !limited {
+                        let per_seed = |keep: &dyn Fn(f64) -> bool| -> Vec<f64> {
+                            (0..args.seeds.len()).map(|k| { let v: Vec<f64> = eval_params.iter().enumerate().filter(|(_, p)| keep(**p)).map(|(i, _)| scores[i][k]).collect(); v.iter().sum::<f64>() / v.len().max(1) as f64 }).collect()
+                        };
+                        let (mm, ms) = mean_std(&per_seed(&|p| (p - 1.0).abs() < 1e-9));
+                        let (xm, xs) = mean_std(&per_seed(&|p| (p - 1.0).abs() >= 1e-9));
+                        cells.push(format!("{mm:.1} ± {ms:.1}"));
+                        cells.push(format!("{xm:.1} ± {xs:.1}"));
+                    }
+                    md += &format!("| {label} | {algo} | {} |\n", cells.join(" | "));
+                }
+            }
+        }
+    }
+    let md = format!(
+        "# {} (paper Section 4.3)\n\nD4RL-normalised scores (mean ± std over seeds {:?}) of policies trained on redm-collected data from gravity 1.0 (`redm collect`, {} transitions per dataset{}), evaluated with {} deterministic episodes. Configs: `configs/<task>.toml` (Table 3){}. Wall time {:.0} s.\n\n{md}",
+        if limited { "Limited data: Table 1 / Table 4" } else { "Mismatched dynamics: Table 5" },
+        args.seeds,
+        Config::shipped(tasks[0], &quick_ov)?.collect.size,
+        if limited { ", cut to the sizes in the first column" } else { "" },
+        Config::shipped(tasks[0], &quick_ov)?.eval.episodes,
+        if args.quick { ", quick settings" } else { "" },
+        start.elapsed().as_secs_f64()
+    );
+    for (label, series) in &figures {
+        plot(&json!({"title": format!("{label}: real return during training (gravity 1.0)"), "xlabel": "epoch", "ylabel": "return", "series": series}), &exp.path.join(format!("plots/curve_{label}.png")))?;
+    }
+    std::fs::write(exp.path.join(format!("{}.csv", name.replace('-', "_"))), &csv)?;
+    std::fs::write(exp.path.join("summary.md"), &md)?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }

@@ -84,7 +84,9 @@ pub fn finetune(config: &Config, sac: &mut Sac, models: Option<&GaussianEnsemble
         env_steps += len as usize;
         buffer.push(&obs, &act, &rew, &next, &term, true);
         if let Some(models) = models.filter(|_| cfg.model_rollouts_per_episode > 0) {
-            rehearsal::add_model_rollouts(task, &config.redm, sac, &mut buffer, models, cfg.model_rollouts_per_episode, device);
+            let m = models.members;
+            let starts = rehearsal::initial_states(task, &config.redm, m * ((cfg.model_rollouts_per_episode + m - 1) / m), device);
+            rehearsal::add_model_rollouts(task, sac, &mut buffer, models, &starts, config.redm.horizon, None);
         }
         for _ in 0..cfg.updates_per_step * len as usize {
             sac.update(&buffer);

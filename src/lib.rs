@@ -7,7 +7,7 @@
 //! - [`nn`]: MLPs, the tanh-Gaussian actor, twin critics, `EnsembleLinear`
 //! - [`dynamics`]: Gaussian dynamics models / ensembles trained by NLL
 //! - [`encoder`]: context encoders φ (Transformer, GRU) [Eq. 1]
-//! - [`rl`]: SAC (`rl::sac`), PPO (`rl::ppo`), replay buffers (`rl::buffer`)
+//! - [`rl`]: SAC (`rl::sac`), PPO (`rl::ppo`), TD3+BC (`rl::td3bc`), replay buffers (`rl::buffer`)
 //! - [`checkpoint`]: atomic safetensors checkpoints of several VarStores
 //! - [`rehearsal`]: ReDM — candidate generation (Alg. 2), policy optimisation (Alg. 3), the loop (Alg. 4)
 //! - [`eval`]: policy evaluation in real environments
@@ -30,6 +30,7 @@ pub mod finetune;
 pub mod export;
 pub mod gym;
 pub mod nn;
+pub mod offline;
 pub mod rehearsal;
 pub mod rl;
 pub mod run;

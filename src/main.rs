@@ -61,6 +61,12 @@ enum Command {
         /// Continue a killed run from its last checkpoint.
         #[arg(long, value_name = "RUN_DIR")]
         resume: Option<PathBuf>,
+        /// Offline data (D4RL HDF5 file or Minari dataset): trains ReDM-o or a baseline (offline.dataset).
+        #[arg(long, value_name = "FILE")]
+        dataset: Option<String>,
+        /// With --dataset: redm-o, maple or mopo (offline.algo).
+        #[arg(long)]
+        algo: Option<String>,
     },
     /// Evaluate a policy in the real environment; prints mean ± std and writes eval.json.
     Eval {
@@ -140,11 +146,42 @@ enum Command {
 
 #[derive(Subcommand)]
 enum Bench {
-    /// One SAC update (batch 256, 256x256 MLPs, HalfCheetah dims) vs eager PyTorch, updates/s.
+    /// SAC update (batch 256, 256x256 MLPs, HalfCheetah dims) vs eager PyTorch, updates/s and the
+    /// fraction of the machine's matmul FLOP rate.
     Sac {
         /// Updates per repeat.
         #[arg(long, default_value_t = 500)]
         updates: usize,
+        /// Repeats (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
+    /// Context-SAC update with the Transformer and the GRU encoder, InvertedPendulum and
+    /// HalfCheetah dims, vs the same architecture and update in eager PyTorch, updates/s.
+    ContextSac {
+        /// Updates per repeat and configuration.
+        #[arg(long, default_value_t = 100)]
+        updates: usize,
+        /// Repeats (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
+    /// Data collection of one model-generation PPO epoch (meta-policy rollouts in a fresh candidate,
+    /// planner r^e and r^c) on InvertedPendulum vs eager PyTorch, generated states/s.
+    Generation {
+        /// PPO epochs per repeat (one fresh candidate each repeat).
+        #[arg(long, default_value_t = 3)]
+        epochs: usize,
+        /// Repeats (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
+    /// NLL training of a 7-member 4x200 swish dynamics ensemble (HalfCheetah dims, batch 256, Adam)
+    /// vs eager PyTorch, samples/s and the fraction of the matmul FLOP rate.
+    Ensemble {
+        /// Training steps per repeat.
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
         /// Repeats (the median is reported).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
@@ -159,6 +196,30 @@ enum Bench {
         /// Repeats (the median is reported).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+    },
+    /// One full ReDM iteration (generate a candidate + E_policy epochs) with the shipped
+    /// InvertedPendulum config (or --config), seconds; redm only.
+    Iteration {
+        /// E_model: PPO epochs of the generation (default: the config's).
+        #[arg(long)]
+        e_model: Option<usize>,
+        /// Repeats (the median is reported).
+        #[arg(long, default_value_t = 1)]
+        repeats: usize,
+    },
+    /// One generation epoch and one policy epoch as N, H, K, the number of candidate models and the
+    /// rollout batch vary: CSV, markdown table and plots.
+    Scaling {
+        /// Repeats per point (the median is reported).
+        #[arg(long, default_value_t = 1)]
+        repeats: usize,
+    },
+    /// sac, context-sac, generation, ensemble, bridge and iteration with their default sizes, and
+    /// one combined table bench_all.md.
+    All {
+        /// E_model of the iteration benchmark (default: the config's).
+        #[arg(long)]
+        e_model: Option<usize>,
     },
 }
 
@@ -220,6 +281,17 @@ fn real_main(cli: Cli) -> Result<()> {
         if let Some(n) = episodes {
             ov.push(Override::flag("episodes", "eval.episodes", *n as i64));
         }
+    }
+    if let Command::Train { dataset, algo, .. } = &cli.command {
+        if let Some(d) = dataset {
+            ov.push(Override::flag("dataset", "offline.dataset", d.as_str()));
+        }
+        if let Some(a) = algo {
+            ov.push(Override::flag("algo", "offline.algo", a.as_str()));
+        }
+    }
+    if let Command::Bench { which: Bench::Iteration { e_model: Some(n), .. } | Bench::All { e_model: Some(n) } } = &cli.command {
+        ov.push(Override::flag("e-model", "redm.e_model", *n as i64));
     }
     if let Command::Finetune { episodes: Some(n), .. } = &cli.command {
         ov.push(Override::flag("episodes", "finetune.episodes", *n as i64));
@@ -294,16 +366,44 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("written to {}", dir.path.join("eval.json").display());
             Ok(())
         }
-        Command::Bench { which: Bench::Sac { updates, repeats } } => {
-            run::seed_everything(config.run.seed);
-            let dir = RunDir::create(&config, "bench-sac")?;
-            redm::bench::sac(updates, repeats, device, &dir)
-        }
-        Command::Bench { which: Bench::Bridge { steps, repeats, .. } } => {
-            let task = config.run.task;
+        Command::Bench { which } => {
             let mut rng = run::seed_everything(config.run.seed);
-            let dir = RunDir::create(&config, "bench-bridge")?;
-            redm::bench::bridge(task, config.run.param.unwrap_or(task.param().default), steps, repeats, &mut rng, config.run.seed, &dir)
+            // Generation, the iteration and scaling run ReDM as shipped for InvertedPendulum unless
+            // a config file is given.
+            let redm_config = || if config_file.is_some() { Ok(config.clone()) } else { Config::shipped(Task::InvertedPendulum, &ov) };
+            let param = config.run.param.unwrap_or(config.run.task.param().default);
+            let (name, rows) = match which {
+                Bench::Sac { updates, repeats } => ("sac", vec![redm::bench::measure_sac_update(updates, repeats, device)?]),
+                Bench::ContextSac { updates, repeats } => ("context_sac", redm::bench::measure_context_sac(updates, repeats, device)?),
+                Bench::Generation { epochs, repeats } => ("generation", vec![redm::bench::measure_generation(&redm_config()?, epochs, repeats, device)?]),
+                Bench::Ensemble { steps, repeats } => ("ensemble", vec![redm::bench::measure_ensemble(steps, repeats, device)?]),
+                Bench::Bridge { steps, repeats, .. } => ("bridge", vec![redm::bench::measure_bridge(config.run.task, param, steps, repeats, &mut rng, config.run.seed)?]),
+                Bench::Iteration { repeats, .. } => ("iteration", redm::bench::measure_iteration(&redm_config()?, repeats, device)?),
+                Bench::Scaling { repeats } => {
+                    let c = redm_config()?;
+                    let dir = RunDir::create(&c, "bench-scaling")?;
+                    return redm::bench::scaling(&c, repeats, device, &dir);
+                }
+                Bench::All { .. } => {
+                    let dir = RunDir::create(&config, "bench-all")?;
+                    return redm::bench::all(&redm_config()?, &mut rng, device, &dir);
+                }
+            };
+            let dir = RunDir::create(&config, &format!("bench-{}", name.replace('_', "-")))?;
+            redm::bench::report(&dir, name, &rows)
+        }
+        Command::Train { resume, .. } if !config.offline.dataset.is_empty() => {
+            if resume.is_some() {
+                bail!("--resume: offline runs (offline.dataset = {}) do not resume yet; start a new run", config.offline.dataset);
+            }
+            run::seed_everything(config.run.seed);
+            let dir = RunDir::create(&config, config.offline.algo.name())?;
+            let t0 = std::time::Instant::now();
+            let mut res = redm::offline::train(&config, dir, device)?;
+            redm::export::export_policy(&mut res.sac, config.run.task, &res.run.path.join("export"))?;
+            let last = res.evals.last().map_or(f64::NAN, |e| e.1);
+            println!("{} on {}: final real return {last:.1} after {:.0} s ({} dynamics models); run directory {}", config.offline.algo.name(), config.offline.dataset, t0.elapsed().as_secs_f64(), res.candidates.iter().map(|m| m.members).sum::<i64>(), res.run.path.display());
+            Ok(())
         }
         Command::Train { resume, .. } => {
             run::seed_everything(config.run.seed);

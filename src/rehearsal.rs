@@ -17,6 +17,7 @@
 
 use crate::checkpoint::write_atomic;
 use crate::config::Config;
+use crate::datasets::OfflineTensors;
 use crate::dynamics::{DynamicsConfig, GaussianEnsemble};
 use crate::encoder::{transition_features, ContextWindow};
 use crate::eval::{evaluate, ContextActor};
@@ -75,6 +76,11 @@ pub struct RedmConfig {
     /// dominant cost, at ~3 GFLOP per PPO epoch for a 2x64 model).
     pub planner_horizon: i64,
     pub planner_gamma: f64,
+    /// Smallest action range of the random planner's N trajectories, as a fraction of the action
+    /// bound (log-spaced from 1). 1 is the paper's uniform random policy; smaller values let the
+    /// planner certify dynamics in which only gentle actions succeed, which a uniform policy over
+    /// the full range almost never finds.
+    pub planner_min_scale: f64,
     /// H: rollout horizon of generation and policy optimisation (Table 2: 20).
     pub horizon: i64,
     /// E_model: PPO epochs per candidate (Table 2: 200).
@@ -124,6 +130,7 @@ impl Default for RedmConfig {
             planner_trajectories: 50,
             planner_horizon: 5,
             planner_gamma: 0.99,
+            planner_min_scale: 1.0,
             horizon: 20,
             e_model: 200,
             e_policy: 20,
@@ -207,17 +214,27 @@ pub fn initial_states(task: Task, cfg: &RedmConfig, n: i64, device: Device) -> T
 enum Behaviour<'a> {
     /// The meta-policy with its context window.
     Policy(&'a Sac),
-    /// Uniform random actions: the random-shooting planner.
-    Uniform,
+    /// Uniform random actions: the random-shooting planner. Of the `per_state` consecutive rows
+    /// that branch from one state, row j draws from ±bound·min_scale^(j/(per_state−1)), log-spaced
+    /// from the full range down to `min_scale` of it (1: plain uniform, as in the paper).
+    Uniform { per_state: i64, min_scale: f64 },
+    /// ReDM-o's planner π_b (noisy, so that N trajectories differ).
+    Planner(&'a dyn Fn(&Tensor) -> Tensor),
 }
 
 impl Behaviour<'_> {
     fn act(self, task: Task, s: &Tensor, win: &ContextWindow) -> Tensor {
         match self {
             Behaviour::Policy(sac) => sac.act(s, Some((&win.window, &win.valid)), false),
-            Behaviour::Uniform => {
-                let b = task.action_bound();
-                Tensor::rand([s.size()[0], task.act_dim() as i64], (Kind::Float, s.device())) * (2.0 * b) - b
+            Behaviour::Planner(f) => f(s),
+            Behaviour::Uniform { per_state, min_scale } => {
+                let (rows, device) = (s.size()[0], s.device());
+                let u = (Tensor::rand([rows, task.act_dim() as i64], (Kind::Float, device)) * 2.0 - 1.0) * task.action_bound();
+                if min_scale >= 1.0 {
+                    return u;
+                }
+                let j = Tensor::arange(rows, (Kind::Int64, device)).remainder(per_state).to_kind(Kind::Float) / (per_state - 1).max(1) as f64;
+                u * (j * min_scale.ln()).exp().unsqueeze(-1)
             }
         }
     }
@@ -345,7 +362,7 @@ struct ModelReward {
 /// printed), averaged over `rc_samples` branches; r^e is the best of N uniform-random branches of
 /// `planner_horizon` steps. Every branch from the same s' sees the same model noise (common random
 /// numbers), so r^e - r^c measures what actions achieve, not which branch was lucky.
-fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, task: Task, cfg: &RedmConfig) -> ModelReward {
+fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, planner: Behaviour, task: Task, cfg: &RedmConfig) -> ModelReward {
     tch::no_grad(|| {
         let h = r.next_obs.len() as i64;
         let n = r.next_obs[0].size()[0];
@@ -366,7 +383,7 @@ fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, task: Task, cf
         let win = ContextWindow { window: rep(&window.view([rows, window.size()[2], window.size()[3]]), c), valid: rep(&valid.view([rows, valid.size()[2]]), c) };
         let rc = branches(c, cfg.rc_horizon, Behaviour::Policy(sac), win).mean_dim(1, false, Kind::Float);
         let none = ContextWindow::new(1, 0, 1, next.device());
-        let re = branches(cfg.planner_trajectories, cfg.planner_horizon, Behaviour::Uniform, none).amax(&[1i64][..], false);
+        let re = branches(cfg.planner_trajectories, cfg.planner_horizon, planner, none).amax(&[1i64][..], false);
         ModelReward { rc: rc.view([h, n]), re: re.view([h, n]) }
     })
 }
@@ -422,11 +439,40 @@ fn cat_batches(parts: &[PpoBatch]) -> PpoBatch {
     PpoBatch { obs: cat(&|b| &b.obs), actions: cat(&|b| &b.actions), log_probs: cat(&|b| &b.log_probs), advantages: cat(&|b| &b.advantages), returns: cat(&|b| &b.returns), values: cat(&|b| &b.values) }
 }
 
-/// Algorithm 2: trains a new candidate model by PPO against the current meta-policy, with the
-/// objective chosen by `cfg.objective`.
-pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, device: Device) -> Result<(GaussianEnsemble, GenerationStats)> {
+/// What Algorithm 5 (ReDM-o, paper Section 3.4 and Appendix B) adds to Algorithm 2.
+pub struct OfflineGuide<'a> {
+    /// Offline transitions: rollout starts, the pre-fit and the likelihood term of Eq. 4.
+    pub data: &'a OfflineTensors,
+    /// π_b, the eligibility planner pretrained on the data (noisy actions).
+    pub planner: &'a dyn Fn(&Tensor) -> Tensor,
+    /// α*: weight of the generation objective against the data log-likelihood (Table 3: 0.01).
+    pub alpha_star: f64,
+    /// Supervised pre-fit of each new candidate ("fit T_μ with the offline data for several epochs").
+    pub pretrain: DynamicsConfig,
+    /// Data rows per PPO minibatch for the likelihood term.
+    pub nll_batch: i64,
+    pub seed: u64,
+}
+
+impl OfflineGuide<'_> {
+    /// `n` states drawn uniformly from the data.
+    pub fn starts(&self, n: i64) -> Tensor {
+        let rows = self.data.obs.size()[0];
+        self.data.obs.index_select(0, &Tensor::randint(rows, [n], (Kind::Int64, self.data.obs.device())))
+    }
+}
+
+/// Algorithm 2 (zero data, `guide` None) or Algorithm 5 (ReDM-o): trains a new candidate model
+/// by PPO against the current meta-policy, with the objective chosen by `cfg.objective`.
+pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option<&OfflineGuide>, device: Device) -> Result<(GaussianEnsemble, GenerationStats)> {
     let start = Instant::now();
-    let model = new_candidate(task, cfg, device)?;
+    let mut model = new_candidate(task, cfg, device)?;
+    if let Some(g) = guide {
+        let mut rng = crate::run::seed_everything(g.seed);
+        model.fit(&g.data.obs, &g.data.actions, &g.data.next_obs, None, &g.pretrain, &mut rng)?;
+    }
+    let model = model;
+    let planner = guide.map_or(Behaviour::Uniform { per_state: cfg.planner_trajectories, min_scale: cfg.planner_min_scale }, |g| Behaviour::Planner(g.planner));
     let mut stats = GenerationStats::default();
     if cfg.ablation == Ablation::RandomModels {
         stats.seconds = start.elapsed().as_secs_f64();
@@ -448,7 +494,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, device: Devic
     let n = cfg.generation_rollouts;
     let h = cfg.horizon;
     for epoch in 0..cfg.e_model {
-        let s0 = initial_states(task, cfg, n, device);
+        let s0 = guide.map_or_else(|| initial_states(task, cfg, n, device), |g| g.starts(n));
         // Regret: every trajectory from a start shares the model's noise (common random numbers).
         let noise: Vec<Tensor> = match cfg.objective {
             Objective::Regret => (0..h).map(|_| Tensor::randn([n, o], (Kind::Float, device))).collect(),
@@ -461,7 +507,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, device: Devic
         let mut parts = Vec::new();
         let (rc_mean, re_mean, reward_mean) = match cfg.objective {
             Objective::Eq3 => {
-                let mr = model_reward(&model, &r, sac, task, cfg);
+                let mr = model_reward(&model, &r, sac, planner, task, cfg);
                 let reward = -&mr.rc * f64::from(u8::from(use_rc)) + &mr.re * (cfg.lambda * f64::from(u8::from(use_re)));
                 parts.push(model_experience(&r, &reward, 0.0, &value, gcfg));
                 (masked_mean(&mr.rc), masked_mean(&mr.re), masked_mean(&reward))
@@ -470,7 +516,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, device: Devic
                 // N uniform-random trajectories from each start; the best stands for the planner.
                 let np = cfg.planner_trajectories;
                 let rep: Vec<Tensor> = noise.iter().map(|e| e.repeat_interleave_self_int(np, 0, None)).collect();
-                let random = rollout(&model, n * np, Behaviour::Uniform, task, h, &s0.repeat_interleave_self_int(np, 0, None), Some(&rep));
+                let random = rollout(&model, n * np, planner, task, h, &s0.repeat_interleave_self_int(np, 0, None), Some(&rep));
                 let best = random.returns().view([n, np]).argmax(1, false) + Tensor::arange(n, (Kind::Int64, device)) * np;
                 let best = random.select(&best);
                 let (pr, br) = (Tensor::stack(&r.reward, 0), Tensor::stack(&best.reward, 0));
@@ -486,7 +532,15 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, device: Devic
         };
         let batch = cat_batches(&parts);
         let value_fn = |x: &Tensor| value.forward(x);
-        let st = ppo::update(&model as &dyn GaussianPolicy, &value_fn, &mut [&mut mopt, &mut vopt], &params, &batch, gcfg);
+        // Eq. 4: α* (generation objective) - log-likelihood of a data minibatch under the model.
+        let nll = |g: &OfflineGuide| {
+            let idx = Tensor::randint(g.data.obs.size()[0], [g.nll_batch], (Kind::Int64, device));
+            let (s, a, s2) = (g.data.obs.index_select(0, &idx), g.data.actions.index_select(0, &idx), g.data.next_obs.index_select(0, &idx));
+            model.nll_loss(&s.unsqueeze(0), &a.unsqueeze(0), &((s2 - &s) / model.delta_scale()).unsqueeze(0))
+        };
+        let aux = || guide.map_or_else(|| Tensor::zeros([], (Kind::Float, device)), nll);
+        let reg = guide.map(|g| ppo::Regulariser { pg_weight: g.alpha_star, aux: &aux });
+        let st = ppo::update_regularised(&model as &dyn GaussianPolicy, &value_fn, &mut [&mut mopt, &mut vopt], &params, &batch, gcfg, reg.as_ref());
         if epoch + 1 == cfg.e_model {
             stats.rc_mean = rc_mean;
             stats.re_mean = re_mean;
@@ -510,16 +564,42 @@ pub struct PolicyStats {
     pub seconds: f64,
 }
 
-/// Rolls out `n` trajectories of the meta-policy in `candidates` (spread evenly over them, from
-/// rehearsal initial states) and stores each one's steps before termination as an episode in
-/// `buffer`. Returns the mean undiscounted return in each candidate.
-pub fn add_model_rollouts(task: Task, cfg: &RedmConfig, sac: &Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, n: i64, device: Device) -> Vec<f64> {
+/// MOPO's uncertainty penalty (Yu et al. 2020), used by MOPO, MAPLE and ReDM-o: synthetic rewards
+/// become r - `coef` · max_i ||σ_i(s, a)||₂ over the members of a supervised ensemble.
+pub struct Penalty<'a> {
+    pub ensemble: &'a GaussianEnsemble,
+    pub coef: f64,
+}
+
+impl Penalty<'_> {
+    /// u(s, a) for rows `s` [B, o], `a` [B, a]: [B].
+    pub fn uncertainty(&self, s: &Tensor, a: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let (_, logvar) = self.ensemble.forward(s, a);
+            let o = self.ensemble.obs_dim;
+            let std = (logvar.narrow(-1, 0, o) * 0.5).exp() * self.ensemble.delta_scale();
+            std.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().amax(&[0i64][..], false)
+        })
+    }
+}
+
+/// Rolls out the meta-policy for `horizon` steps from `starts` ([n, o]) in `candidates`
+/// (trajectories spread evenly over them) and stores each one's steps before termination as an
+/// episode in `buffer`, rewards penalised by `penalty` if given. Returns the mean undiscounted
+/// (unpenalised) return in each candidate.
+pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, starts: &Tensor, horizon: i64, penalty: Option<&Penalty>) -> Vec<f64> {
     let m = candidates.members;
-    let per_model = (n + m - 1) / m;
-    let r = rollout(candidates, per_model, Behaviour::Policy(sac), task, cfg.horizon, &initial_states(task, cfg, m * per_model, device), None);
+    let per_model = starts.size()[0] / m;
+    let starts = starts.narrow(0, 0, m * per_model);
+    let r = rollout(candidates, per_model, Behaviour::Policy(sac), task, horizon, &starts, None);
     // [B, H, ·] per trajectory.
     let bt = |v: &Vec<Tensor>| Tensor::stack(v, 1);
-    let (obs, act, next, rew, term, alive) = (bt(&r.obs), bt(&r.act), bt(&r.next_obs), bt(&r.reward), bt(&r.terminal).to_kind(Kind::Float), bt(&r.alive));
+    let (obs, act, next, mut rew, term, alive) = (bt(&r.obs), bt(&r.act), bt(&r.next_obs), bt(&r.reward), bt(&r.terminal).to_kind(Kind::Float), bt(&r.alive));
+    if let Some(p) = penalty {
+        let (b, h) = (m * per_model, horizon);
+        let u = p.uncertainty(&obs.view([b * h, -1]), &act.view([b * h, -1])).view([b, h]);
+        rew = rew - u * p.coef;
+    }
     let lengths: Vec<i64> = Vec::try_from(alive.sum_dim_intlist(1, false, Kind::Int64)).unwrap_or_default();
     for (i, &len) in lengths.iter().enumerate() {
         if len == 0 {
@@ -539,7 +619,9 @@ pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut
     let start = Instant::now();
     let mut stats = PolicyStats::default();
     for _ in 0..cfg.e_policy {
-        stats.return_per_model = add_model_rollouts(task, cfg, sac, buffer, candidates, cfg.policy_rollouts, device);
+        let m = candidates.members;
+        let starts = initial_states(task, cfg, m * ((cfg.policy_rollouts + m - 1) / m), device);
+        stats.return_per_model = add_model_rollouts(task, sac, buffer, candidates, &starts, cfg.horizon, None);
         for _ in 0..cfg.sac_updates_per_epoch {
             let st = sac.update(buffer);
             stats.critic_loss = st.critic_loss;
@@ -724,7 +806,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     for k in state.iterations..cfg.e_total {
         // Reproducible per iteration, also across a resume.
         tch::manual_seed((config.run.seed as i64) * 1_000_003 + k as i64);
-        let (model, gen) = generate_candidate(task, cfg, &sac, device)?;
+        let (model, gen) = generate_candidate(task, cfg, &sac, None, device)?;
         models.push(model);
         random_models.push(new_candidate(task, cfg, device)?);
         let stacked = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>())?;
@@ -796,11 +878,11 @@ mod tests {
         let live = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 0.0, 1.0, 0.0]);
         // Zero noise: one step from upright stays near upright (IP reward 1), dead rows give 0.
         let eps = [Tensor::zeros([6, 4], (Kind::Float, Device::Cpu))];
-        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Behaviour::Uniform, ContextWindow::new(6, 0, 1, Device::Cpu), &eps, 0.99)).unwrap();
+        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Behaviour::Uniform { per_state: 3, min_scale: 0.1 }, ContextWindow::new(6, 0, 1, Device::Cpu), &eps, 0.99)).unwrap();
         assert_eq!(ret, [1.0, 1.0, 1.0, 0.0, 1.0, 0.0]);
         // A huge shared draw pushes every branch past the angle limit whatever the action: all 0.
         let eps = [Tensor::full([6, 4], 50.0, (Kind::Float, Device::Cpu))];
-        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Behaviour::Uniform, ContextWindow::new(6, 0, 1, Device::Cpu), &eps, 0.99)).unwrap();
+        let ret: Vec<f32> = Vec::try_from(branch_return(&m, task, &s, &live, Behaviour::Uniform { per_state: 3, min_scale: 0.1 }, ContextWindow::new(6, 0, 1, Device::Cpu), &eps, 0.99)).unwrap();
         assert_eq!(ret, [0.0; 6]);
         // step_with_noise is the mean plus σ ε in the candidate's units.
         let a = Tensor::zeros([6, 1], (Kind::Float, Device::Cpu));
@@ -808,6 +890,23 @@ mod tests {
         let e = Tensor::randn([6, 4], (Kind::Float, Device::Cpu));
         let want = (mean + (logvar * 0.5).exp() * &e) * m.delta_scale() + &s;
         assert!(bool::try_from(m.step_with_noise(&s, &a, &e).allclose(&want, 1e-6, 1e-6, false)).unwrap());
+    }
+
+    #[test]
+    fn planner_ranges_are_log_spaced_per_state() {
+        let task = Task::InvertedPendulum;
+        let s = Tensor::zeros([4000, 4], (Kind::Float, Device::Cpu));
+        let none = ContextWindow::new(1, 0, 1, Device::Cpu);
+        let a = Behaviour::Uniform { per_state: 4, min_scale: 0.001 }.act(task, &s, &none).view([1000, 4]).abs();
+        let max: Vec<f32> = Vec::try_from(a.amax(&[0i64][..], false)).unwrap();
+        // Ranges 3, 0.3, 0.03, 0.003: each column's largest |a| is just under its range.
+        for (j, m) in max.iter().enumerate() {
+            let range = 3.0 * 0.1f32.powi(j as i32);
+            assert!(*m <= range * 1.0001 && *m > 0.9 * range, "row {j}: max |a| {m}, range {range}");
+        }
+        // min_scale 1: every row uses the full range (the paper's random policy).
+        let full: Vec<f32> = Vec::try_from(Behaviour::Uniform { per_state: 4, min_scale: 1.0 }.act(task, &s, &none).view([1000, 4]).abs().amax(&[0i64][..], false)).unwrap();
+        assert!(full.iter().all(|m| *m > 2.7), "{full:?}");
     }
 
     #[test]

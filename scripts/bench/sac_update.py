@@ -2,16 +2,21 @@
 
 Actor: 256x256 ReLU trunk, mean and log-std heads (log-std squashed into [-5, 2]); twin Q 256x256;
 Adam (q lr 1e-3, policy lr 3e-4, alpha lr 1e-3); policy delay 2; Polyak 0.005 on the targets.
-Prints one JSON line: {"updates_per_s": [...one per repeat...]}.
+As CleanRL, the actor step also computes the critics' weight gradients (redm skips them).
+Prints one JSON line: {"updates_per_s": [...one per repeat...], "matmul_gflops": [...]}.
 """
 
 import argparse
 import json
-import time
+import os
+import sys
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_util import matmul_gflops, rates, setup  # noqa: E402
 
 
 class Actor(nn.Module):
@@ -46,8 +51,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
+    setup(args.threads)
     o, a, h, b = args.obs, args.act, args.hidden, args.batch
     actor, q1, q2 = Actor(o, a, h), q_net(o, a, h), q_net(o, a, h)
     q1t, q2t = q_net(o, a, h), q_net(o, a, h)
@@ -93,15 +97,7 @@ def main():
                 for p, tp in zip(net.parameters(), tgt.parameters()):
                     tp.data.mul_(0.995).add_(0.005 * p.data)
 
-    for s in range(50):
-        update(s)
-    rates = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        for s in range(args.updates):
-            update(s)
-        rates.append(args.updates / (time.perf_counter() - t0))
-    print(json.dumps({"updates_per_s": rates}))
+    print(json.dumps({"updates_per_s": rates(update, 1, args.updates, args.repeats, warmup=min(50, args.updates)), "matmul_gflops": matmul_gflops(args.repeats)}))
 
 
 if __name__ == "__main__":

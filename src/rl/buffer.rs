@@ -40,6 +40,19 @@ pub struct Context {
     pub next_valid: Tensor,
 }
 
+impl Batch {
+    /// Rows of several batches in one (all with context windows or all without): MOPO / MAPLE mix
+    /// real and model transitions this way.
+    pub fn cat(parts: &[Batch]) -> Batch {
+        let cat = |f: &dyn Fn(&Batch) -> &Tensor| Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0);
+        let context = parts.iter().all(|b| b.context.is_some()).then(|| {
+            let c = |f: &dyn Fn(&Context) -> &Tensor| Tensor::cat(&parts.iter().filter_map(|b| b.context.as_ref().map(f)).collect::<Vec<_>>(), 0);
+            Context { window: c(&|x| &x.window), valid: c(&|x| &x.valid), next_window: c(&|x| &x.next_window), next_valid: c(&|x| &x.next_valid) }
+        });
+        Batch { obs: cat(&|b| &b.obs), act: cat(&|b| &b.act), rew: cat(&|b| &b.rew), next_obs: cat(&|b| &b.next_obs), terminated: cat(&|b| &b.terminated), context }
+    }
+}
+
 impl ReplayBuffer {
     pub fn new(capacity: i64, obs_dim: i64, act_dim: i64, device: Device) -> ReplayBuffer {
         let f = |d: &[i64]| Tensor::zeros(d, (Kind::Float, device));

@@ -1,9 +1,10 @@
 //! Learners: SAC for the (context-conditioned) adaptive policy, PPO for candidate-model
-//! generation, and their replay buffer.
+//! generation, TD3+BC for ReDM-o's planner and offline baseline, and their replay buffer.
 
 pub mod buffer;
 pub mod ppo;
 pub mod sac;
+pub mod td3bc;
 
 use crate::eval::EvalResult;
 use crate::tasks::Task;

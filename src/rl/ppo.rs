@@ -147,6 +147,8 @@ pub struct PpoBatch {
 pub struct PpoStats {
     pub policy_loss: f64,
     pub value_loss: f64,
+    /// The regulariser's auxiliary loss (last minibatch; 0 without one).
+    pub aux_loss: f64,
     pub entropy: f64,
     pub approx_kl: f64,
     pub clip_frac: f64,
@@ -172,9 +174,22 @@ pub fn clip_grad_norm(params: &[Tensor], max: f64) -> f64 {
     norm
 }
 
+/// A regularised PPO objective: `pg_weight` x (clipped surrogate - entropy bonus) + value loss +
+/// `aux()` (drawn afresh per minibatch). ReDM-o's Eq. 4 weights the generation objective by α* and
+/// adds the model's negative log-likelihood of the offline data (paper Section 3.4, Appendix C.2).
+pub struct Regulariser<'a> {
+    pub pg_weight: f64,
+    pub aux: &'a dyn Fn() -> Tensor,
+}
+
 /// PPO epochs over `batch`. `params` are all trainable tensors of policy and value (for the global
 /// gradient norm); every optimizer in `opts` is zeroed and stepped together.
 pub fn update(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, opts: &mut [&mut nn::Optimizer], params: &[Tensor], b: &PpoBatch, cfg: &PpoConfig) -> PpoStats {
+    update_regularised(policy, value, opts, params, b, cfg, None)
+}
+
+/// [`update`] with an optional [`Regulariser`].
+pub fn update_regularised(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, opts: &mut [&mut nn::Optimizer], params: &[Tensor], b: &PpoBatch, cfg: &PpoConfig, reg: Option<&Regulariser>) -> PpoStats {
     let n = b.obs.size()[0];
     let mb = (n / cfg.minibatches).max(1);
     let mut stats = PpoStats::default();
@@ -210,7 +225,12 @@ pub fn update(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, op
             } else {
                 (&new_v - &ret).square().mean(Kind::Float) * 0.5
             };
-            let loss = &pg_loss - &entropy * cfg.ent_coef + &v_loss * cfg.vf_coef;
+            let mut loss = (&pg_loss - &entropy * cfg.ent_coef) * reg.map_or(1.0, |r| r.pg_weight) + &v_loss * cfg.vf_coef;
+            if let Some(r) = reg {
+                let aux = (r.aux)();
+                stats.aux_loss = f64::try_from(&aux).unwrap_or(f64::NAN);
+                loss = loss + aux;
+            }
             for o in opts.iter_mut() {
                 o.zero_grad();
             }

@@ -1,0 +1,227 @@
+//! Rehearsal with offline data (paper Section 3.4, Algorithm 5, Appendix B/C): ReDM-o and the
+//! model-based baselines that share its parts, in the OfflineRL-Kit split (dynamics / policy /
+//! buffer / trainer).
+//!
+//! One loop serves the three algorithms:
+//! - a supervised Gaussian ensemble fitted to the data by NLL (OfflineRL-Kit recipe);
+//! - the candidate set: its elites (MOPO, MAPLE), plus for ReDM-o one generated candidate every
+//!   `generation_interval` epochs (Algorithm 5: pre-fitted to the data, then PPO on
+//!   α*·(−r^c + λ r^e) minus the data log-likelihood, Eq. 4, with π_b — TD3+BC pretrained on the
+//!   data — as the eligibility planner and rollout starts drawn from the data);
+//! - SAC on a mixture of real transitions (`real_ratio`) and H-step synthetic rollouts from data
+//!   states, with MOPO's uncertainty penalty r − c·max_i ||σ_i(s, a)||;
+//! - the policy: plain SAC (MOPO) or the context-conditioned adaptive policy (MAPLE, ReDM-o).
+//!
+//! MAPLE is therefore exactly ReDM-o with generation switched off. Synthetic rewards come from the
+//! task's reward function for all three (the paper's task knowledge; MOPO learns it instead).
+
+use crate::config::Config;
+use crate::datasets::{self, OfflineData, OfflineTensors};
+use crate::dynamics::GaussianEnsemble;
+use crate::eval::{evaluate, ContextActor};
+use crate::gym::GymEnv;
+use crate::record;
+use crate::rehearsal::{self, OfflineGuide, Penalty};
+use crate::rl::buffer::{Batch, ReplayBuffer};
+use crate::rl::sac::Sac;
+use crate::rl::td3bc::Td3Bc;
+use crate::run::RunDir;
+use crate::tasks::Task;
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OfflineAlgo {
+    /// ReDM-o (paper Algorithm 5 within Algorithm 4).
+    RedmO,
+    /// MAPLE (Chen et al. 2021): supervised ensemble + context policy.
+    Maple,
+    /// MOPO (Yu et al. 2020): supervised ensemble + penalty + plain SAC.
+    Mopo,
+}
+
+impl OfflineAlgo {
+    pub fn name(self) -> &'static str {
+        match self {
+            OfflineAlgo::RedmO => "redm-o",
+            OfflineAlgo::Maple => "maple",
+            OfflineAlgo::Mopo => "mopo",
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OfflineConfig {
+    /// D4RL HDF5 file, Minari `main_data.hdf5` / dataset folder / id; empty: zero-data ReDM.
+    pub dataset: String,
+    /// Train on K transitions of it drawn with `subset_seed` (0: all of it).
+    pub subset: usize,
+    pub subset_seed: u64,
+    pub algo: OfflineAlgo,
+    /// Coefficient of MOPO's uncertainty penalty (Table 3: 0.25).
+    pub penalty: f64,
+    /// H: synthetic rollout length (Table 3: 20, 10 for some tasks; MOPO's own default is 5).
+    pub rollout_horizon: i64,
+    /// Synthetic trajectories per epoch, started from data states.
+    pub rollout_batch: i64,
+    /// Fraction of real transitions in each SAC minibatch (MOPO / MAPLE: 0.05).
+    pub real_ratio: f64,
+    /// Policy epochs in all (each: one batch of rollouts, then `sac_updates_per_epoch` updates).
+    pub epochs: usize,
+    pub sac_updates_per_epoch: usize,
+    /// ReDM-o: a new candidate every this many epochs (the paper: 50).
+    pub generation_interval: usize,
+    /// α* of Eq. 4 (Table 3: 0.01).
+    pub alpha_star: f64,
+    /// Epochs of the supervised pre-fit of each generated candidate.
+    pub pretrain_epochs: usize,
+    /// TD3+BC updates for the planner π_b.
+    pub planner_steps: usize,
+    /// Std of π_b's Gaussian exploration noise as a fraction of the action bound (TD3: 0.1).
+    pub planner_noise: f64,
+    /// Capacity of the synthetic-transition buffer.
+    pub model_buffer: i64,
+    /// Evaluate in the real env every this many epochs (and at the end).
+    pub eval_every: usize,
+}
+
+impl Default for OfflineConfig {
+    fn default() -> Self {
+        OfflineConfig {
+            dataset: String::new(),
+            subset: 0,
+            subset_seed: 0,
+            algo: OfflineAlgo::RedmO,
+            penalty: 0.25,
+            rollout_horizon: 20,
+            rollout_batch: 256,
+            real_ratio: 0.05,
+            epochs: 100,
+            sac_updates_per_epoch: 200,
+            generation_interval: 10,
+            alpha_star: 0.01,
+            pretrain_epochs: 5,
+            planner_steps: 20_000,
+            planner_noise: 0.1,
+            model_buffer: 500_000,
+            eval_every: 10,
+        }
+    }
+}
+
+/// Loads `cfg.dataset` for `task` (validated by [`datasets::load`]) and draws the subset.
+pub fn load_dataset(cfg: &OfflineConfig, task: Task) -> Result<OfflineData> {
+    if cfg.dataset.is_empty() {
+        bail!("key `offline.dataset`: no dataset given (a D4RL HDF5 file or a Minari dataset; `redm collect` makes one)");
+    }
+    let data = datasets::load(Path::new(&cfg.dataset), task)?;
+    if cfg.subset > 0 {
+        return data.subset(cfg.subset, cfg.subset_seed).with_context(|| format!("key `offline.subset` = {} of {}", cfg.subset, cfg.dataset));
+    }
+    Ok(data)
+}
+
+/// The real transitions as episodes in a replay buffer (context windows never cross episodes).
+fn offline_buffer(data: &OfflineData, t: &OfflineTensors, device: Device) -> ReplayBuffer {
+    let mut buf = ReplayBuffer::new(data.len().max(1) as i64, data.obs_dim as i64, data.act_dim as i64, device);
+    for ep in data.episodes() {
+        let (s, n) = (ep.start as i64, (ep.end - ep.start) as i64);
+        let cut = |x: &Tensor| x.narrow(0, s, n);
+        buf.push(&cut(&t.obs), &cut(&t.actions), &cut(&t.rewards), &cut(&t.next_obs), &cut(&t.terminals), true);
+    }
+    buf
+}
+
+/// What an offline run returns.
+pub struct OfflineResult {
+    pub sac: Sac,
+    pub candidates: Vec<GaussianEnsemble>,
+    /// (epoch, real return) of every evaluation.
+    pub evals: Vec<(usize, f64)>,
+    pub run: RunDir,
+}
+
+/// ReDM-o, MAPLE or MOPO (by `config.offline.algo`) on `config.offline.dataset`.
+pub fn train(config: &Config, run: RunDir, device: Device) -> Result<OfflineResult> {
+    let task = config.run.task;
+    let cfg = &config.offline;
+    let data = load_dataset(cfg, task)?;
+    let t = data.tensors(device);
+    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    let mut metrics = run.metrics()?;
+    let start = Instant::now();
+    let mut rng = crate::run::seed_everything(config.run.seed);
+
+    // Supervised ensemble (dynamics only: rewards are the task's).
+    let mut dcfg = config.dynamics.clone();
+    dcfg.predict_reward = false;
+    let mut ensemble = GaussianEnsemble::new(o, a, &dcfg, device)?;
+    let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, &dcfg, &mut rng)?;
+    metrics.log("dynamics", &record! {"epochs" => fit.epochs, "holdout_mse_standardised" => fit.holdout_mse_standardised, "holdout_nll" => fit.holdout_nll, "elites" => fit.elites.clone(), "transitions" => data.len(), "wall_s" => start.elapsed().as_secs_f64()})?;
+    let mut candidates = vec![ensemble.select(&fit.elites)?];
+
+    let encoder = (cfg.algo != OfflineAlgo::Mopo).then_some(&config.encoder);
+    let mut sac = Sac::new(o, a, task.action_bound(), &config.sac, encoder, device)?;
+    let penalty = Penalty { ensemble: &ensemble, coef: cfg.penalty };
+    let planner = if cfg.algo == OfflineAlgo::RedmO {
+        let (p, report) = crate::rl::td3bc::train_offline(&t, task.action_bound(), &config.td3bc, cfg.planner_steps as i64, None, &run.child("planner")?)?;
+        metrics.log("planner", &record! {"steps" => cfg.planner_steps, "report" => serde_json::to_value(&report)?})?;
+        Some(p)
+    } else {
+        None
+    };
+    let planner_fn = |s: &Tensor| planner.as_ref().map_or_else(|| s.zeros_like(), |p: &Td3Bc| p.act_noisy(s, cfg.planner_noise));
+    // Generated candidates share the supervised models' architecture: they are pre-fitted to the
+    // same data and rolled out in one stacked ensemble with them.
+    let redm_cfg = rehearsal::RedmConfig { model_hidden: dcfg.hidden.clone(), ..config.redm.clone() };
+    let real = offline_buffer(&data, &t, device);
+    let mut model_buf = ReplayBuffer::new(cfg.model_buffer, o, a, device);
+    let mut eval_env = GymEnv::for_task(task, config.run.param)?;
+    let mut evals = Vec::new();
+    let bar = crate::run::progress(cfg.epochs as u64, cfg.algo.name());
+    let n_real = ((config.sac.batch_size as f64) * cfg.real_ratio).round() as i64;
+    let n_model = config.sac.batch_size - n_real;
+    for epoch in 1..=cfg.epochs {
+        if cfg.algo == OfflineAlgo::RedmO && (epoch - 1) % cfg.generation_interval.max(1) == 0 {
+            let guide = OfflineGuide { data: &t, planner: &planner_fn, alpha_star: cfg.alpha_star, pretrain: crate::dynamics::DynamicsConfig { members: 1, elites: 1, max_epochs: cfg.pretrain_epochs, predict_reward: false, ..dcfg.clone() }, nll_batch: config.dynamics.batch_size, seed: config.run.seed + epoch as u64 };
+            let (model, gen) = rehearsal::generate_candidate(task, &redm_cfg, &sac, Some(&guide), device)?;
+            metrics.log("generation", &record! {"epoch" => epoch, "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean, "nll" => gen.ppo.aux_loss, "seconds" => gen.seconds})?;
+            candidates.push(model);
+        }
+        let set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
+        let starts = t.obs.index_select(0, &Tensor::randint(t.obs.size()[0], [cfg.rollout_batch], (Kind::Int64, device)));
+        let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &starts, cfg.rollout_horizon, Some(&penalty));
+        let k = sac.context_len;
+        let mut last = Default::default();
+        for _ in 0..cfg.sac_updates_per_epoch {
+            let batch = Batch::cat(&[real.sample(n_real, k), model_buf.sample(n_model, k)]);
+            last = sac.update_on(&batch);
+        }
+        let mut rec = record! {"epoch" => epoch, "models" => set.members, "model_return_mean" => returns.iter().sum::<f64>() / returns.len().max(1) as f64, "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "alpha" => last.alpha, "wall_s" => start.elapsed().as_secs_f64()};
+        if epoch % cfg.eval_every.max(1) == 0 || epoch == cfg.epochs {
+            let res = evaluate(&mut eval_env, &mut ContextActor::new(&sac, task, device), config.eval.episodes, config.run.seed + 10_000)?;
+            rec.insert("real_return_mean".into(), res.mean.into());
+            rec.insert("real_return_std".into(), res.std.into());
+            if let Ok(score) = datasets::normalized_score(task.name(), res.mean) {
+                rec.insert("normalized_score".into(), score.into());
+            }
+            evals.push((epoch, res.mean));
+            bar.set_message(format!("return {:.1}", res.mean));
+            sac.save(&run.path.join("checkpoints").join("policy.safetensors"))?;
+        }
+        metrics.log("epoch", &rec)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let ck = run.path.join("checkpoints").join("models");
+    std::fs::create_dir_all(&ck)?;
+    for (i, m) in candidates.iter().enumerate() {
+        m.save(&ck.join(format!("set_{i:03}.safetensors")))?;
+    }
+    Ok(OfflineResult { sac, candidates, evals, run })
+}
