@@ -279,7 +279,7 @@ fn episode_buffer(o: i64, a: i64, device: Device) -> ReplayBuffer {
 
 fn encoder_label(e: &EncoderConfig) -> String {
     match e.kind {
-        EncoderKind::Transformer => format!("Transformer (K {}, d {}, {} heads, {} layers, z {})", e.context_len, e.d_model, e.heads, e.layers, e.z_dim),
+        EncoderKind::Transformer => format!("Transformer (K {}, d {}, {} heads, {} block{}, z {})", e.context_len, e.d_model, e.heads, e.layers, if e.layers == 1 { "" } else { "s" }, e.z_dim),
         EncoderKind::Gru => format!("GRU (K {}, hidden {}, z {})", e.context_len, e.gru_hidden, e.z_dim),
     }
 }

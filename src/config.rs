@@ -133,7 +133,8 @@ impl Config {
         }
     }
 
-    /// The config shipped in `configs/` for a zero-data task (embedded in the binary).
+    /// The config shipped in `configs/` for a task (embedded in the binary): paper Table 2 for the
+    /// zero-data tasks, Table 3 (ReDM-o) for the locomotion tasks.
     pub fn shipped(task: Task, overrides: &[Override]) -> Result<Config> {
         let (name, text) = match task {
             Task::InvertedPendulum => ("configs/inverted_pendulum.toml", include_str!("../configs/inverted_pendulum.toml")),
@@ -272,6 +273,22 @@ mod tests {
         let h = Config::shipped(Task::Hopper, &[]).unwrap();
         assert_eq!((h.redm.lambda, h.redm.e_model, h.offline.alpha_star, h.offline.penalty), (0.1, 5, 0.01, 0.25));
         assert_eq!(Config::shipped(Task::Walker2d, &[]).unwrap().offline.rollout_horizon, 10);
+    }
+
+    #[test]
+    fn every_file_in_configs_parses() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                Config::load(Some(&path), &[]).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 8, "only {n} configs found");
+        let r = Config::load(Some(&dir.join("inverted_pendulum_regret.toml")), &[]).unwrap();
+        assert_eq!(r.redm.objective, crate::rehearsal::Objective::Regret);
     }
 
     #[test]

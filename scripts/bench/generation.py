@@ -6,9 +6,10 @@ Per epoch: rehearsal initial states (N(0, I) clipped, terminal ones redrawn); H 
 meta-policy (Transformer or GRU context encoder + 256x256 tanh-Gaussian actor) in a fresh E = 1
 candidate (2x64 swish, Gaussian Δs with soft-clamped log-variance); at every generated state r^c
 (policy branches of rc_horizon steps) and r^e (the best of N uniform-random branches of
-planner_horizon steps), all branches from a state sharing the model's noise; the model reward
--r^c + λ r^e and the candidate's PPO experience (value net, GAE, steps before termination). A fresh
-candidate and value net per repeat, as `generate_candidate` builds them; no PPO update.
+planner_horizon steps, multi-scale when planner_min_scale < 1), all branches from a state sharing
+the model's noise; the model reward -r^c + λ r^e and the candidate's PPO experience (value net,
+GAE, steps before termination). A fresh candidate and value net per repeat, as
+`generate_candidate` builds them; no PPO update.
 
 --spec: JSON {"obs", "act", "bound", "lo", "hi", "redm": RedmConfig, "encoder": EncoderConfig,
 "actor_hidden", "epochs", "repeats"}. Prints one JSON line: {"states_per_s": [...one per repeat...]}
@@ -161,8 +162,17 @@ def collect_epoch(task, cfg, policy, model, value):
         c = cfg["rc_samples"]
         rc_win = Window(0, 0, 0, torch.stack(r["win"]).view(rows, k, -1).repeat_interleave(c, 0), torch.stack(r["valid"]).view(rows, k).repeat_interleave(c, 0))
         rc = branches(c, cfg["rc_horizon"], policy.act, rc_win).mean(1)
-        uniform = lambda s, _: torch.rand(s.shape[0], task.a) * (2 * task.bound) - task.bound  # noqa: E731
-        re = branches(cfg["planner_trajectories"], cfg["planner_horizon"], uniform, None).amax(1)
+        per_state, min_scale = cfg["planner_trajectories"], cfg["planner_min_scale"]
+
+        def uniform(s, _):
+            # redm's multi-scale planner: row j of a state's N draws from ±bound·min_scale^(j/(N-1)).
+            u = (torch.rand(s.shape[0], task.a) * 2 - 1) * task.bound
+            if min_scale >= 1.0:
+                return u
+            j = torch.arange(s.shape[0]).remainder(per_state).float() / max(per_state - 1, 1)
+            return u * (j * math.log(min_scale)).exp()[:, None]
+
+        re = branches(per_state, cfg["planner_horizon"], uniform, None).amax(1)
         reward = -rc.view(h, n) + re.view(h, n) * cfg["lambda"]
 
         # The candidate's PPO experience (redm's `model_experience`).
