@@ -84,8 +84,7 @@ pub fn finetune(config: &Config, sac: &mut Sac, models: Option<&GaussianEnsemble
         env_steps += len as usize;
         buffer.push(&obs, &act, &rew, &next, &term, true);
         if let Some(models) = models.filter(|_| cfg.model_rollouts_per_episode > 0) {
-            let m = models.members;
-            let starts = rehearsal::initial_states(task, &config.redm, m * ((cfg.model_rollouts_per_episode + m - 1) / m), device);
+            let starts = rehearsal::starts_for(task, &config.redm, models.members, cfg.model_rollouts_per_episode, device);
             rehearsal::add_model_rollouts(task, sac, &mut buffer, models, &starts, config.redm.horizon, None);
         }
         for _ in 0..cfg.updates_per_step * len as usize {

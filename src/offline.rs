@@ -164,6 +164,8 @@ pub fn train(config: &Config, run: RunDir, device: Device) -> Result<OfflineResu
     let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, &dcfg, &mut rng)?;
     metrics.log("dynamics", &record! {"epochs" => fit.epochs, "holdout_mse_standardised" => fit.holdout_mse_standardised, "holdout_nll" => fit.holdout_nll, "elites" => fit.elites.clone(), "transitions" => data.len(), "wall_s" => start.elapsed().as_secs_f64()})?;
     let mut candidates = vec![ensemble.select(&fit.elites)?];
+    // The stacked rollout ensemble, rebuilt only when a candidate joins (stacking copies weights).
+    let mut set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
 
     let encoder = (cfg.algo != OfflineAlgo::Mopo).then_some(&config.encoder);
     let mut sac = Sac::new(o, a, task.action_bound(), &config.sac, encoder, device)?;
@@ -192,8 +194,8 @@ pub fn train(config: &Config, run: RunDir, device: Device) -> Result<OfflineResu
             let (model, gen) = rehearsal::generate_candidate(task, &redm_cfg, &sac, Some(&guide), device)?;
             metrics.log("generation", &record! {"epoch" => epoch, "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean, "nll" => gen.ppo.aux_loss, "seconds" => gen.seconds})?;
             candidates.push(model);
+            set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
         }
-        let set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
         let starts = t.obs.index_select(0, &Tensor::randint(t.obs.size()[0], [cfg.rollout_batch], (Kind::Int64, device)));
         let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &starts, cfg.rollout_horizon, Some(&penalty));
         let k = sac.context_len;

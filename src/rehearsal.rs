@@ -564,6 +564,12 @@ pub struct PolicyStats {
     pub seconds: f64,
 }
 
+/// At least `n` rehearsal initial states, rounded up to a multiple of `members` so that every
+/// candidate gets the same number of trajectories in [`add_model_rollouts`].
+pub fn starts_for(task: Task, cfg: &RedmConfig, members: i64, n: i64, device: Device) -> Tensor {
+    initial_states(task, cfg, members * ((n + members - 1) / members), device)
+}
+
 /// MOPO's uncertainty penalty (Yu et al. 2020), used by MOPO, MAPLE and ReDM-o: synthetic rewards
 /// become r - `coef` · max_i ||σ_i(s, a)||₂ over the members of a supervised ensemble.
 pub struct Penalty<'a> {
@@ -619,8 +625,7 @@ pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut
     let start = Instant::now();
     let mut stats = PolicyStats::default();
     for _ in 0..cfg.e_policy {
-        let m = candidates.members;
-        let starts = initial_states(task, cfg, m * ((cfg.policy_rollouts + m - 1) / m), device);
+        let starts = starts_for(task, cfg, candidates.members, cfg.policy_rollouts, device);
         stats.return_per_model = add_model_rollouts(task, sac, buffer, candidates, &starts, cfg.horizon, None);
         for _ in 0..cfg.sac_updates_per_epoch {
             let st = sac.update(buffer);
