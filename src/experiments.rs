@@ -334,6 +334,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     let mut csv = String::from("task,param,redm_mean,redm_std,random_mean,random_std,expert,relative,beats_random_2se,seeds\n");
     let mut md = String::from("| task | parameter | ReDM | random | expert (SAC online) | relative score | ReDM > random + 2 SE |\n|---|---|---|---|---|---|---|\n");
     let (mut fig1, mut fig2, mut fig11) = (vec![], vec![], vec![]);
+    let mut runs_md = String::from("| task | seed | training wall time (s) | peak RSS so far (MiB) |\n|---|---|---|---|\n");
     let start = Instant::now();
     for &task in &tasks {
         let p = task.param();
@@ -346,7 +347,9 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
             run::seed_everything(seed);
             let dir = exp.child(&format!("{}/seed_{seed}", task.name()))?;
             std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
+            let run_start = Instant::now();
             let trained = rehearsal::train(&cfg, dir, false, device)?;
+            runs_md += &format!("| {task} | {seed} | {:.0} | {:.0} |\n", run_start.elapsed().as_secs_f64(), run::peak_rss_mib().unwrap_or(f64::NAN));
             for (i, &param) in p.paper_values.iter().enumerate() {
                 redm[i].push(eval_context_policy(&trained.sac, task, param, episodes, seed + 20_000, device)?.mean);
             }
@@ -384,7 +387,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     }
     let wall = start.elapsed().as_secs_f64();
     md = format!(
-        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with its shipped config (`configs/<task>.toml`{}), never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}",
+        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with its shipped config (`configs/<task>.toml`{}), never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nPeak RSS is the experiment process's high-water mark after each run (Linux VmHWM).\n\n{runs_md}",
         args.seeds,
         if args.quick { ", quick settings" } else { "" },
         if args.quick { 1 } else { config.eval.episodes },

@@ -836,6 +836,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
             bar.set_message(format!("real return {:.1}", res.mean));
         }
         rec.insert("wall_s".into(), start.elapsed().as_secs_f64().into());
+        rec.insert("peak_rss_mib".into(), crate::run::peak_rss_mib().into());
         metrics.log("iteration", &rec)?;
         metrics.log("model_returns", &record! {"iteration" => k + 1, "returns" => pol.return_per_model})?;
         state.iterations = k + 1;

@@ -73,6 +73,13 @@ pub fn seed_everything(seed: u64) -> StdRng {
     StdRng::seed_from_u64(seed)
 }
 
+/// Peak resident memory of this process so far (Linux `VmHWM`), in MiB; `None` elsewhere.
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: f64 = status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kib / 1024.0)
+}
+
 /// A run directory.
 #[derive(Clone, Debug)]
 pub struct RunDir {
@@ -233,6 +240,17 @@ macro_rules! record {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn peak_memory_grows_with_a_large_allocation() {
+        let before = peak_rss_mib().unwrap();
+        // More than the high-water mark so far, so the mark must move whatever ran before.
+        let big = vec![1u8; ((before + 64.0) * 1048576.0) as usize];
+        let after = peak_rss_mib().unwrap();
+        assert!(big.iter().step_by(4096).all(|&b| b == 1));
+        assert!(after >= before + 60.0, "VmHWM {before} -> {after} MiB after touching {} MiB", before + 64.0);
+    }
 
     #[test]
     fn run_dir_layout_and_metrics_stream() {
