@@ -187,6 +187,11 @@ impl GaussianEnsemble {
         });
     }
 
+    /// The input standardisation (mean, std over [s, a]).
+    pub fn scaler(&self) -> (Tensor, Tensor) {
+        (self.scaler_mu.shallow_clone(), self.scaler_std.shallow_clone())
+    }
+
     /// Sets the unit in which outputs are predicted ([Δs] or [Δs, r]).
     pub fn set_target_scale(&mut self, scale: &Tensor) {
         tch::no_grad(|| {
@@ -239,6 +244,17 @@ impl GaussianEnsemble {
     pub fn set_max_std(&mut self, std: f64) {
         tch::no_grad(|| {
             let _ = self.max_logvar.fill_(2.0 * std.ln());
+        });
+    }
+
+    /// Multiplies the weights of the mean outputs by `gain` (a prior on how strongly a fresh model
+    /// responds to its inputs; biases start at zero, so the model's output at the scaler's centre
+    /// is unchanged).
+    pub fn scale_mean_output(&mut self, gain: f64) {
+        let out = self.obs_dim + self.predict_reward as i64;
+        let w = &self.layers[self.layers.len() - 1].weight;
+        tch::no_grad(|| {
+            let _ = w.narrow(-1, 0, out).g_mul_scalar_(gain);
         });
     }
 

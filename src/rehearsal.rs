@@ -36,6 +36,14 @@ use std::time::Instant;
 use tch::nn::{self as tnn, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
+/// What a fresh candidate standardises its inputs by (see [`RedmConfig::model_input_scale`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InputScale {
+    Bounds,
+    Rehearsal,
+}
+
 /// How the model-generation objective of Eq. 3, max_M E[-r^c + λ r^e], is turned into PPO experience.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -96,6 +104,15 @@ pub struct RedmConfig {
     /// Initial upper bound of a fresh candidate's noise std in those units (learnable). A std of 1
     /// unit is a random walk that ends most rollouts by luck, whatever the policy does.
     pub model_max_std: f64,
+    /// Prior on a fresh candidate's responsiveness: its mean outputs' weights are multiplied by a
+    /// gain drawn log-uniformly from [lo, hi] per candidate (one value: fixed). 1 is the plain
+    /// OfflineRL-Kit initialisation, whose Δs moves by only a few percent of a unit per unit of
+    /// input; M^random draws from the same prior.
+    pub model_gain: Vec<f64>,
+    /// What a candidate's inputs are standardised by: `bounds` (midpoint and half-range of the
+    /// state bounds) or `rehearsal` (mean and std of the rehearsal initial states, the scale
+    /// states take in rollouts; much smaller than loose velocity bounds).
+    pub model_input_scale: InputScale,
     /// Std of the rehearsal initial states per dimension (paper: N(0, I), i.e. 1; one value is
     /// broadcast), clipped to the task's state bounds and resampled where terminal.
     pub init_scale: Vec<f64>,
@@ -138,6 +155,8 @@ impl Default for RedmConfig {
             model_hidden: vec![64, 64],
             delta_scale: 0.1,
             model_max_std: 1.28,
+            model_gain: vec![1.0],
+            model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
             generation_rollouts: 64,
             rc_samples: 1,
@@ -167,6 +186,11 @@ impl RedmConfig {
         if self.e_total == 0 {
             bail!("key `redm.e_total`: expected at least 1 iteration");
         }
+        match self.model_gain[..] {
+            [g] if g > 0.0 => {}
+            [lo, hi] if lo > 0.0 && hi >= lo => {}
+            _ => bail!("key `redm.model_gain`: expected [gain] or [lo, hi] with 0 < lo <= hi, got {:?}", self.model_gain),
+        }
         Ok(())
     }
 }
@@ -177,13 +201,28 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
     let dcfg = DynamicsConfig { members: 1, elites: 1, hidden: cfg.model_hidden.clone(), weight_decay: vec![0.0; cfg.model_hidden.len() + 1], predict_reward: false, ..DynamicsConfig::default() };
     let mut m = GaussianEnsemble::new(task.obs_dim() as i64, task.act_dim() as i64, &dcfg, device)?;
     let (lo, hi) = task.state_bounds();
-    let mid: Vec<f32> = lo.iter().zip(&hi).map(|(l, h)| ((l + h) / 2.0) as f32).collect();
     let half: Vec<f32> = lo.iter().zip(&hi).map(|(l, h)| ((h - l) / 2.0) as f32).collect();
-    let mut mu = mid.clone();
-    mu.extend(vec![0.0f32; task.act_dim()]);
-    let mut std = half.clone();
-    std.extend(vec![task.action_bound() as f32; task.act_dim()]);
-    m.set_scaler(&Tensor::from_slice(&mu).to_device(device), &Tensor::from_slice(&std).to_device(device));
+    let (mid, spread) = match cfg.model_input_scale {
+        InputScale::Bounds => (
+            Tensor::from_slice(&lo.iter().zip(&hi).map(|(l, h)| ((l + h) / 2.0) as f32).collect::<Vec<_>>()).to_device(device),
+            Tensor::from_slice(&half).to_device(device),
+        ),
+        InputScale::Rehearsal => {
+            let s = initial_states(task, cfg, 4096, device);
+            (s.mean_dim(0, false, Kind::Float), s.std_dim(0, false, false).clamp_min(1e-3))
+        }
+    };
+    let act = task.act_dim() as i64;
+    let mu = Tensor::cat(&[mid, Tensor::zeros([act], (Kind::Float, device))], 0);
+    let std = Tensor::cat(&[spread, Tensor::full([act], task.action_bound(), (Kind::Float, device))], 0);
+    m.set_scaler(&mu, &std);
+    let gain = match cfg.model_gain[..] {
+        [lo, hi] => (lo.ln() + Tensor::rand([1], (Kind::Double, Device::Cpu)).double_value(&[0]) * (hi / lo).ln()).exp(),
+        _ => cfg.model_gain[0],
+    };
+    if gain != 1.0 {
+        m.scale_mean_output(gain);
+    }
     let scale: Vec<f32> = half.iter().map(|h| h * cfg.delta_scale as f32).collect();
     m.set_target_scale(&Tensor::from_slice(&scale).to_device(device));
     m.set_max_std(cfg.model_max_std);
@@ -873,6 +912,35 @@ mod tests {
         let scale: Vec<f32> = Vec::try_from(m.delta_scale()).unwrap();
         // half-ranges 0.9 and 0.07 times delta_scale 0.1
         assert!((scale[0] - 0.09).abs() < 1e-6 && (scale[1] - 0.007).abs() < 1e-6, "{scale:?}");
+    }
+
+    #[test]
+    fn model_gain_scales_a_fresh_candidates_mean_and_input_scale_follows_the_rehearsal_states() {
+        let task = Task::InvertedPendulum;
+        let s = Tensor::randn([64, 4], (Kind::Float, Device::Cpu)) * 0.1;
+        let a = Tensor::randn([64, 1], (Kind::Float, Device::Cpu));
+        let fresh = |cfg: &RedmConfig| {
+            tch::manual_seed(11);
+            new_candidate(task, cfg, Device::Cpu).unwrap()
+        };
+        let plain = fresh(&RedmConfig::default());
+        let strong = fresh(&RedmConfig { model_gain: vec![7.0], ..RedmConfig::default() });
+        let (m1, v1) = plain.forward(&s, &a);
+        let (m7, v7) = strong.forward(&s, &a);
+        assert!(bool::try_from((m1 * 7.0).allclose(&m7, 1e-5, 1e-6, false)).unwrap());
+        assert!(bool::try_from(v1.allclose(&v7, 1e-6, 1e-6, false)).unwrap(), "the noise head is left alone");
+        // A range draws one gain per candidate inside it.
+        let ranged = fresh(&RedmConfig { model_gain: vec![2.0, 3.0], ..RedmConfig::default() });
+        let ratio = f64::try_from(ranged.forward(&s, &a).0.abs().sum(Kind::Double) / plain.forward(&s, &a).0.abs().sum(Kind::Double)).unwrap();
+        assert!((2.0..=3.0).contains(&ratio), "gain {ratio}");
+        assert!(RedmConfig { model_gain: vec![3.0, 2.0], ..RedmConfig::default() }.validate(task).is_err());
+        // Bounds: the pole angle is scaled by its half-range 0.5; rehearsal: by the std of the
+        // non-terminal starts (|angle| < 0.2, about 0.115).
+        let std = |m: &GaussianEnsemble| Vec::<f32>::try_from(m.scaler().1).unwrap();
+        assert!((std(&plain)[1] - 0.5).abs() < 1e-6);
+        let rehearsal = fresh(&RedmConfig { model_input_scale: InputScale::Rehearsal, ..RedmConfig::default() });
+        assert!((std(&rehearsal)[1] - 0.115).abs() < 0.01, "{:?}", std(&rehearsal));
+        assert_eq!(std(&rehearsal)[4], 3.0, "actions keep their bound");
     }
 
     #[test]
