@@ -313,8 +313,12 @@ fn real_main(cli: Cli) -> Result<()> {
 
     match cli.command {
         Command::Envs => {
-            print_envs();
-            Ok(())
+            use std::io::Write;
+            // A reader that stops early (`| head`) is not an error.
+            match std::io::stdout().lock().write_all(envs_table().as_bytes()) {
+                Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+                _ => Ok(()),
+            }
         }
         Command::Eval { out, .. } => {
             let task = config.run.task;
@@ -491,15 +495,20 @@ fn real_main(cli: Cli) -> Result<()> {
     }
 }
 
-fn print_envs() {
-    println!(
+/// The `redm envs` table (written in one go: `redm envs | head` must not panic on a closed pipe).
+fn envs_table() -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    writeln!(
+        out,
         "{:<18} {:<31} {:>3} {:>3} {:>7} {:>6}  {:<14} {:>7}  {}",
         "task", "gymnasium id", "obs", "act", "|a|<=", "steps", "parameter", "default", "paper values"
-    );
+    ).ok();
     for t in Task::ALL {
         let p = t.param();
         let vals: Vec<String> = p.paper_values.iter().map(|v| v.to_string()).collect();
-        println!(
+        writeln!(
+            out,
             "{:<18} {:<31} {:>3} {:>3} {:>7} {:>6}  {:<14} {:>7}  {}",
             t.name(),
             t.gym_id(),
@@ -510,15 +519,16 @@ fn print_envs() {
             p.name,
             p.default,
             vals.join(", ")
-        );
+        ).ok();
     }
-    println!("\nParameters:");
+    writeln!(out, "\nParameters:").ok();
     for t in Task::ALL {
         let p = t.param();
         let reward = match t.forward_proxy() {
             None => "exact".to_string(),
             Some(f) => format!("exact except the forward term, proxied by obs[{}]", f.velocity_index),
         };
-        println!("  {:<18} {} = {}; reward from task knowledge: {}", t.name(), p.name, p.meaning, reward);
+        writeln!(out, "  {:<18} {} = {}; reward from task knowledge: {}", t.name(), p.name, p.meaning, reward).ok();
     }
+    out
 }
