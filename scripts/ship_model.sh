@@ -17,7 +17,7 @@ params=$("$redm" envs | python -c "
 import sys
 for line in sys.stdin:
     if line.split() and line.split()[0] == sys.argv[1]:
-        print(' '.join(line.replace(',', ' ').split()[8:]))" "$task")
+        print(' '.join(line.replace(',', ' ').split()[8:])); break" "$task")
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
 for p in $params; do for s in "${seeds[@]}"; do for pol in "$out/policy.pt" random; do
   tag=$([ "$pol" = random ] && echo random || echo policy)
@@ -29,23 +29,30 @@ import json, sys, statistics as st, pathlib, csv
 run, out, task, cmd, episodes, tmp, seeds, *params = sys.argv[1:]
 seeds = seeds.split()
 rows = list(csv.DictReader(open(f"{run}/iteration.csv")))
-wall = float(rows[-1]["wall_s"]); peak = rows[-1].get("peak_rss_mib") or "n/a"
+wall = float(rows[-1]["wall_s"]); peak = rows[-1].get("peak_rss_mib")
+peak = f"{float(peak):.0f}" if peak else "n/a"
 res = lambda tag, p, s: json.load(open(f"{tmp}/{tag}_{p}_{s}.json"))
 def ms(xs): return f"{st.mean(xs):.1f} ± {st.pstdev(xs):.1f}"
-lines = [f"# `{pathlib.Path(out).name}`: ReDM (zero data) on {task}", "",
-         "Trained only on generated candidate models; the real environment was used for the progress",
+import tomllib
+redm_cfg = tomllib.load(open(f"{run}/config.toml", "rb")).get("redm", {})
+kind = {"random-models": ("the M^random ablation (zero data)", "random candidate models (no generation)"),
+        "no-diversity": ("ReDM without diversity (zero data)", "generated candidate models"),
+        "no-eligibility": ("ReDM without eligibility (zero data)", "generated candidate models")}.get(
+        redm_cfg.get("ablation", "none"), ("ReDM (zero data)", "generated candidate models"))
+lines = [f"# `{pathlib.Path(out).name}`: {kind[0]} on {task}", "",
+         f"Trained only on {kind[1]}; the real environment was used for the progress",
          "numbers in iteration.csv, never for training. Load it with `redm eval --policy",
          f"models/{pathlib.Path(out).name}/policy.pt --task {task} --param P`, or in Python with",
          "`scripts/redm_policy.py` (`RedmPolicy`).", "",
          "Trained with:", "", "```", cmd, "```", "",
-         f"Training wall time {wall:.0} s, peak RSS {peak} MiB (2-core machine, 1 LibTorch thread); {len(rows)} iterations",
+         f"Training wall time {wall:.0f} s, peak RSS {peak} MiB (2-core machine, 1 LibTorch thread); {len(rows)} iterations",
          f"(candidate models). The resolved config is `config.toml` here.", "",
          f"## Real returns (deterministic policy, {episodes} episodes per evaluation seed)", "",
          "| parameter | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std over seeds | random policy |",
          "|---" * (len(seeds) + 3) + "|"]
 for p in params:
-    pol = [res("policy", p, s)["mean"] for s in seeds]
-    rnd = [res("random", p, s)["mean"] for s in seeds]
+    pol = [res("policy", p, s)["result"]["mean"] for s in seeds]
+    rnd = [res("random", p, s)["result"]["mean"] for s in seeds]
     lines.append(f"| {p} | " + " | ".join(f"{x:.1f}" for x in pol) + f" | {ms(pol)} | {ms(rnd)} |")
 lines += ["", "Per-iteration progress of the training run (real return at the default parameter):", "",
           "| iteration | real return |", "|---|---|"] + [f"| {r['iteration']} | {r.get('real_return_mean','')} |" for r in rows]

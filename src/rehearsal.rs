@@ -44,6 +44,33 @@ pub enum InputScale {
     Rehearsal,
 }
 
+/// How r^e aggregates the planner's N random trajectories (see [`RedmConfig::eligibility`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Eligibility {
+    BestOfN,
+    Mean,
+}
+
+impl Eligibility {
+    /// r^e from the returns of N branches per state, `[rows, N]` -> `[rows]`.
+    fn aggregate(self, returns: &Tensor) -> Tensor {
+        match self {
+            Eligibility::BestOfN => returns.amax(&[1i64][..], false),
+            Eligibility::Mean => returns.mean_dim(1, false, Kind::Float),
+        }
+    }
+
+    /// The branch per state that stands for the planner in the regret objective, `[rows, N]` ->
+    /// `[rows]` indices: the best, or one drawn uniformly (an unbiased sample of the mean).
+    fn pick(self, returns: &Tensor) -> Tensor {
+        match self {
+            Eligibility::BestOfN => returns.argmax(1, false),
+            Eligibility::Mean => Tensor::randint(returns.size()[1], [returns.size()[0]], (Kind::Int64, returns.device())),
+        }
+    }
+}
+
 /// How the model-generation objective of Eq. 3, max_M E[-r^c + λ r^e], is turned into PPO experience.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -89,6 +116,11 @@ pub struct RedmConfig {
     /// planner certify dynamics in which only gentle actions succeed, which a uniform policy over
     /// the full range almost never finds.
     pub planner_min_scale: f64,
+    /// r^e from the planner's N random trajectories: `best-of-n` (the paper: some action sequence
+    /// succeeds, chosen in hindsight) or `mean` (their average: what behaviour that does not know
+    /// the model achieves, so a model cannot be eligible only for a policy that already knows it;
+    /// the regret objective then uses one uniformly drawn trajectory per start, an unbiased sample).
+    pub eligibility: Eligibility,
     /// H: rollout horizon of generation and policy optimisation (Table 2: 20).
     pub horizon: i64,
     /// E_model: PPO epochs per candidate (Table 2: 200).
@@ -148,6 +180,7 @@ impl Default for RedmConfig {
             planner_horizon: 5,
             planner_gamma: 0.99,
             planner_min_scale: 1.0,
+            eligibility: Eligibility::BestOfN,
             horizon: 20,
             e_model: 200,
             e_policy: 20,
@@ -422,7 +455,7 @@ fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, planner: Behav
         let win = ContextWindow { window: rep(&window.view([rows, window.size()[2], window.size()[3]]), c), valid: rep(&valid.view([rows, valid.size()[2]]), c) };
         let rc = branches(c, cfg.rc_horizon, Behaviour::Policy(sac), win).mean_dim(1, false, Kind::Float);
         let none = ContextWindow::new(1, 0, 1, next.device());
-        let re = branches(cfg.planner_trajectories, cfg.planner_horizon, planner, none).amax(&[1i64][..], false);
+        let re = cfg.eligibility.aggregate(&branches(cfg.planner_trajectories, cfg.planner_horizon, planner, none));
         ModelReward { rc: rc.view([h, n]), re: re.view([h, n]) }
     })
 }
@@ -552,12 +585,13 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
                 (masked_mean(&mr.rc), masked_mean(&mr.re), masked_mean(&reward))
             }
             Objective::Regret => {
-                // N uniform-random trajectories from each start; the best stands for the planner.
+                // N uniform-random trajectories from each start; the best (or a uniformly drawn
+                // one, an unbiased sample of their mean) stands for the planner.
                 let np = cfg.planner_trajectories;
                 let rep: Vec<Tensor> = noise.iter().map(|e| e.repeat_interleave_self_int(np, 0, None)).collect();
                 let random = rollout(&model, n * np, planner, task, h, &s0.repeat_interleave_self_int(np, 0, None), Some(&rep));
-                let best = random.returns().view([n, np]).argmax(1, false) + Tensor::arange(n, (Kind::Int64, device)) * np;
-                let best = random.select(&best);
+                let pick = cfg.eligibility.pick(&random.returns().view([n, np]));
+                let best = random.select(&(pick + Tensor::arange(n, (Kind::Int64, device)) * np));
                 let (pr, br) = (Tensor::stack(&r.reward, 0), Tensor::stack(&best.reward, 0));
                 if use_rc {
                     parts.push(model_experience(&r, &-&pr, 0.0, &value, gcfg));
@@ -941,6 +975,18 @@ mod tests {
         let rehearsal = fresh(&RedmConfig { model_input_scale: InputScale::Rehearsal, ..RedmConfig::default() });
         assert!((std(&rehearsal)[1] - 0.115).abs() < 0.01, "{:?}", std(&rehearsal));
         assert_eq!(std(&rehearsal)[4], 3.0, "actions keep their bound");
+    }
+
+    #[test]
+    fn eligibility_takes_the_best_or_the_mean_of_the_planner_branches() {
+        let r = Tensor::from_slice(&[1.0f32, 5.0, 3.0, 2.0, 0.0, 4.0]).view([2, 3]);
+        assert_eq!(Vec::<f32>::try_from(Eligibility::BestOfN.aggregate(&r)).unwrap(), [5.0, 4.0]);
+        assert_eq!(Vec::<f32>::try_from(Eligibility::Mean.aggregate(&r)).unwrap(), [3.0, 2.0]);
+        assert_eq!(Vec::<i64>::try_from(Eligibility::BestOfN.pick(&r)).unwrap(), [1, 2]);
+        // Uniform picks: every branch is drawn about equally often.
+        let picks = Eligibility::Mean.pick(&Tensor::zeros([30000, 3], (Kind::Float, Device::Cpu)));
+        let counts: Vec<i64> = Vec::try_from(picks.bincount::<Tensor>(None, 3)).unwrap();
+        assert!(counts.iter().all(|&c| (c - 10000).abs() < 500), "{counts:?}");
     }
 
     #[test]
