@@ -148,7 +148,7 @@ fn online(name: &str, config: &Config, args: &ExperimentArgs, device: Device) ->
         md += &format!("\nSAC update speed measured in this run against eager PyTorch (`scripts/bench/sac_update.py`):\n\n{}", crate::bench::markdown_table(&[rates], tch::get_num_threads() as usize));
     }
     write_json(&exp.path.join("summary.json"), &json!({"experiment": name, "task": task.name(), "env_steps": total, "seeds": args.seeds, "runs": rows.iter().map(|(s, r)| json!({"seed": s, "report": r})).collect::<Vec<_>>()}))?;
-    std::fs::write(exp.path.join("summary.md"), &md)?;
+    write_summary(&exp.path, &md)?;
     plot(&json!({"title": format!("{name}: {}", task.gym_id()), "xlabel": "env steps", "ylabel": "eval return", "series": series}), &exp.path.join("plots").join("learning_curve.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
@@ -267,7 +267,7 @@ fn dynamics_fit(config: &Config, args: &ExperimentArgs, device: Device) -> Resul
     }
     md += "\nRollout error: mean over dimensions and trajectories of the squared error of the elites' mean prediction, in units of the data's per-dimension state std, after k open-loop steps with the real actions.\n";
     write_json(&exp.path.join("summary.json"), &json!({"experiment": "dynamics-fit", "task": task.name(), "transitions": n, "runs": rows}))?;
-    std::fs::write(exp.path.join("summary.md"), &md)?;
+    write_summary(&exp.path, &md)?;
     plot(&json!({"title": format!("open-loop rollout error, {}", task.gym_id()), "xlabel": "rollout step", "ylabel": "MSE (standardised state)", "logy": true, "series": curves}), &exp.path.join("plots").join("rollout_error.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
@@ -279,6 +279,13 @@ fn quick_overrides() -> Vec<Override> {
         .iter()
         .map(|s| Override::set(s))
         .collect()
+}
+
+/// Writes `summary.md` ending with the exact command line, so a table carries its overrides.
+fn write_summary(dir: &Path, md: &str) -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).map(|a| if a.contains([' ', '"', '[']) { format!("'{a}'") } else { a }).collect();
+    std::fs::write(dir.join("summary.md"), format!("{md}\nCommand: `redm {}` (redm {}).\n", args.join(" "), env!("CARGO_PKG_VERSION")))?;
+    Ok(())
 }
 
 /// The shipped config of `task` with the command line's overrides (and the quick ones).
@@ -394,7 +401,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         args.seeds[0]
     );
     std::fs::write(exp.path.join("zero_data.csv"), &csv)?;
-    std::fs::write(exp.path.join("summary.md"), &md)?;
+    write_summary(&exp.path, &md)?;
     plot(&json!({"title": "Figure 1: relative performance of ReDM", "xlabel": "parameter index (see table)", "ylabel": "(ReDM - random) / (expert - random)", "series": fig1}), &exp.path.join("plots/figure1_relative_performance.png"))?;
     plot(&json!({"title": "Figure 2: minimal model error", "xlabel": "candidate models", "ylabel": "min_M ||M(s,a) - s'||^2", "logy": true, "series": fig2}), &exp.path.join("plots/figure2_min_model_error.png"))?;
     plot(&json!({"title": "Figure 11: ReDM learning curves (default parameter)", "xlabel": "candidate models", "ylabel": "real return", "series": fig11}), &exp.path.join("plots/figure11_learning_curves.png"))?;
@@ -466,7 +473,7 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
         md += &format!("| {name} | {fm:.1} ± {fs:.1} | {im:.1} ± {is:.1} | {rm:.1} ± {rs:.1} |\n");
     }
     let md = format!("# Ablation on InvertedPendulum (paper Section 4.2)\n\nSeeds {:?}{}.\n\n{md}", args.seeds, if args.quick { ", quick settings" } else { ", 10 candidates per run" });
-    std::fs::write(exp.path.join("summary.md"), &md)?;
+    write_summary(&exp.path, &md)?;
     plot(&json!({"title": "Figure 6: sorted (return in candidate - real return)", "xlabel": "candidate (sorted)", "ylabel": "relative performance", "series": fig6}), &exp.path.join("plots/figure6_relative_performance.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
@@ -550,7 +557,7 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
         start.elapsed().as_secs_f64()
     );
     std::fs::write(exp.path.join("finetune.csv"), &csv)?;
-    std::fs::write(exp.path.join("summary.md"), &md)?;
+    write_summary(&exp.path, &md)?;
     plot(&json!({"title": format!("Figure 3: fine-tuning on {}", task.gym_id()), "xlabel": "real episodes", "ylabel": "return", "series": series}), &exp.path.join("plots/figure3_finetune.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
@@ -681,7 +688,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
         plot(&json!({"title": format!("{label}: real return during training (gravity 1.0)"), "xlabel": "epoch", "ylabel": "return", "series": series}), &exp.path.join(format!("plots/curve_{label}.png")))?;
     }
     std::fs::write(exp.path.join(format!("{}.csv", name.replace('-', "_"))), &csv)?;
-    std::fs::write(exp.path.join("summary.md"), &md)?;
+    write_summary(&exp.path, &md)?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }
