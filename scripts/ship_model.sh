@@ -3,6 +3,7 @@
 # the exported policy.pt per parameter value and evaluation seed (redm eval, deterministic), the
 # random policy's on the same seeds, training time and the exact command that trained it.
 #   bash scripts/ship_model.sh RUN_DIR NAME "COMMAND THAT TRAINED IT" [EPISODES] [SEEDS...]
+# (REDM_MODELS_DIR=DIR writes DIR/NAME instead of models/NAME, e.g. to evaluate a run only.)
 set -euo pipefail
 run=${1:?run dir}; name=${2:?model name}; cmd=${3:?training command}; episodes=${4:-10}
 shift $(( $# < 4 ? $# : 4 )); seeds=("${@:-0 1 2}"); [ $# -eq 0 ] && seeds=(0 1 2)
@@ -11,7 +12,7 @@ source "$root/scripts/env.sh"
 redm="$root/target/release/redm"
 [ -f "$run/export/policy.pt" ] || "$redm" export "$run" --quiet
 task=$(python -c "import tomllib,sys;print(tomllib.load(open(sys.argv[1],'rb'))['run']['task'])" "$run/config.toml")
-out="$root/models/$name"; mkdir -p "$out"
+out="${REDM_MODELS_DIR:-$root/models}/$name"; mkdir -p "$out"
 cp "$run/export/policy.pt" "$run/export/policy.json" "$run/config.toml" "$out/"
 params=$("$redm" envs | python -c "
 import sys
