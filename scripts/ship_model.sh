@@ -6,7 +6,7 @@
 # (REDM_MODELS_DIR=DIR writes DIR/NAME instead of models/NAME, e.g. to evaluate a run only.)
 set -euo pipefail
 run=${1:?run dir}; name=${2:?model name}; cmd=${3:?training command}; episodes=${4:-10}
-shift $(( $# < 4 ? $# : 4 )); seeds=("${@:-0 1 2}"); [ $# -eq 0 ] && seeds=(0 1 2)
+shift $(( $# < 4 ? $# : 4 )); seeds=("$@"); if [ ${#seeds[@]} -eq 0 ]; then seeds=(0 1 2); fi
 root=$(cd "$(dirname "$0")/.." && pwd)
 source "$root/scripts/env.sh"
 redm="$root/target/release/redm"

@@ -253,9 +253,7 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
         [lo, hi] => (lo.ln() + Tensor::rand([1], (Kind::Double, Device::Cpu)).double_value(&[0]) * (hi / lo).ln()).exp(),
         _ => cfg.model_gain[0],
     };
-    if gain != 1.0 {
-        m.scale_mean_output(gain);
-    }
+    m.scale_mean_output(gain);
     let scale: Vec<f32> = half.iter().map(|h| h * cfg.delta_scale as f32).collect();
     m.set_target_scale(&Tensor::from_slice(&scale).to_device(device));
     m.set_max_std(cfg.model_max_std);
