@@ -208,6 +208,12 @@ impl Config {
         if let Ok(serde_json::Value::Object(enc)) = serde_json::to_value(&self.encoder) {
             out.extend(enc.into_iter().map(|(k, v)| (format!("encoder.{k}"), v)));
         }
+        // Offline runs also hold a supervised ensemble and choose their policy by algorithm.
+        if !self.offline.dataset.is_empty() {
+            out.insert("offline.algo".to_string(), serde_json::json!(self.offline.algo.name()));
+            out.insert("dynamics.hidden".to_string(), serde_json::json!(self.dynamics.hidden));
+            out.insert("dynamics.members".to_string(), serde_json::json!(self.dynamics.members));
+        }
         out
     }
 

@@ -639,7 +639,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
                             let (td3, _) = crate::rl::td3bc::train_offline(&data, task.action_bound(), &cfg.td3bc, steps, None, &dir)?;
                             eval_params.iter().map(|&p| eval_at(&mut crate::rl::td3bc::Td3BcActor(&td3), p)).collect::<Result<_>>()?
                         } else {
-                            let res = crate::offline::train(&cfg, dir, device)?;
+                            let res = crate::offline::train(&cfg, dir, false, device)?;
                             curves.push(stream_series(&res.run.path, "epoch", "real_return_mean")?);
                             eval_params.iter().map(|&p| eval_at(&mut ContextActor::new(&res.sac, task, device), p)).collect::<Result<_>>()?
                         };

@@ -397,13 +397,13 @@ fn real_main(cli: Cli) -> Result<()> {
             redm::bench::report(&dir, name, &rows)
         }
         Command::Train { resume, .. } if !config.offline.dataset.is_empty() => {
-            if resume.is_some() {
-                bail!("--resume: offline runs (offline.dataset = {}) do not resume yet; start a new run", config.offline.dataset);
-            }
             run::seed_everything(config.run.seed);
-            let dir = RunDir::create(&config, config.offline.algo.name())?;
+            let (dir, resuming) = match resume {
+                Some(d) => (RunDir { path: d }, true),
+                None => (RunDir::create(&config, config.offline.algo.name())?, false),
+            };
             let t0 = std::time::Instant::now();
-            let mut res = redm::offline::train(&config, dir, device)?;
+            let mut res = redm::offline::train(&config, dir, resuming, device)?;
             redm::export::export_policy(&mut res.sac, config.run.task, &res.run.path.join("export"))?;
             let last = res.evals.last().map_or(f64::NAN, |e| e.1);
             println!("{} on {}: final real return {last:.1} after {:.0} s ({} dynamics models); run directory {}", config.offline.algo.name(), config.offline.dataset, t0.elapsed().as_secs_f64(), res.candidates.iter().map(|m| m.members).sum::<i64>(), res.run.path.display());

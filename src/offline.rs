@@ -21,7 +21,7 @@ use crate::dynamics::GaussianEnsemble;
 use crate::eval::{evaluate, ContextActor};
 use crate::gym::GymEnv;
 use crate::record;
-use crate::rehearsal::{self, OfflineGuide, Penalty};
+use crate::rehearsal::{self, OfflineGuide, Penalty, TrainState};
 use crate::rl::buffer::{Batch, ReplayBuffer};
 use crate::rl::sac::Sac;
 use crate::rl::td3bc::Td3Bc;
@@ -146,13 +146,62 @@ pub struct OfflineResult {
     pub run: RunDir,
 }
 
-/// ReDM-o, MAPLE or MOPO (by `config.offline.algo`) on `config.offline.dataset`.
-pub fn train(config: &Config, run: RunDir, device: Device) -> Result<OfflineResult> {
+/// Writes `model` to `path` atomically (a kill leaves the previous file or none).
+fn save_model_atomic(model: &GaussianEnsemble, path: &Path) -> Result<()> {
+    // tch picks the format by extension: the temp file must end in .safetensors too.
+    let tmp = path.with_extension("tmp.safetensors");
+    model.save(&tmp)?;
+    std::fs::File::open(&tmp)?.sync_all()?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+}
+
+/// Checkpoint after an epoch: the supervised ensemble, the candidate sets (`models/set_000` the
+/// elites, then one file per generated candidate), the policy, and the state last, so a kill at
+/// any moment leaves the previous epoch's checkpoint loadable.
+fn save_checkpoint(dir: &Path, ensemble: &GaussianEnsemble, candidates: &[GaussianEnsemble], vouched: usize, sac: &Sac, state: &TrainState) -> Result<()> {
+    let ck = dir.join("checkpoints");
+    std::fs::create_dir_all(ck.join("models"))?;
+    let ens = ck.join("ensemble.safetensors");
+    if !ens.exists() {
+        save_model_atomic(ensemble, &ens)?;
+    }
+    // Candidates are fixed once made; those the previous state does not vouch for (`vouched`
+    // first ones do) may be stale leftovers of a kill between a model file and the state.
+    for (i, m) in candidates.iter().enumerate().skip(vouched) {
+        save_model_atomic(m, &ck.join("models").join(format!("set_{i:03}.safetensors")))?;
+    }
+    sac.save(&ck.join("policy.safetensors"))?;
+    crate::checkpoint::write_atomic(&ck.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())
+}
+
+/// Epochs among 1..=`epochs` that start with a new generated candidate (ReDM-o).
+fn generation_epochs(cfg: &OfflineConfig, epochs: usize) -> usize {
+    if cfg.algo != OfflineAlgo::RedmO || epochs == 0 {
+        return 0;
+    }
+    (epochs - 1) / cfg.generation_interval.max(1) + 1
+}
+
+/// ReDM-o, MAPLE or MOPO (by `config.offline.algo`) on `config.offline.dataset`. `resume`:
+/// continue the run in `run` from its last checkpoint (every epoch is one). A resumed run keeps
+/// its fitted ensemble, candidates, planner and policy; its synthetic-rollout buffer, which the
+/// checkpoint does not hold, is refilled by the restored policy, and Adam restarts.
+pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Result<OfflineResult> {
     let task = config.run.task;
     let cfg = &config.offline;
     let data = load_dataset(cfg, task)?;
     let t = data.tensors(device);
     let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    let ck = run.path.join("checkpoints");
+    let mut state = TrainState::new(config);
+    if resume {
+        state = rehearsal::load_state(&ck)?;
+        state.check(config, &ck.join("state.json"))?;
+        // The epoch in progress when the run died may have logged metrics: drop them.
+        crate::run::prune_metrics(&run.path, "epoch", state.iterations as f64)?;
+        eprintln!("resuming {} after epoch {}", run.path.display(), state.iterations);
+    }
+    let done = state.iterations;
     let mut metrics = run.metrics()?;
     let start = Instant::now();
     let mut rng = crate::run::seed_everything(config.run.seed);
@@ -161,34 +210,64 @@ pub fn train(config: &Config, run: RunDir, device: Device) -> Result<OfflineResu
     let mut dcfg = config.dynamics.clone();
     dcfg.predict_reward = false;
     let mut ensemble = GaussianEnsemble::new(o, a, &dcfg, device)?;
-    let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, &dcfg, &mut rng)?;
-    metrics.log("dynamics", &record! {"epochs" => fit.epochs, "holdout_mse_standardised" => fit.holdout_mse_standardised, "holdout_nll" => fit.holdout_nll, "elites" => fit.elites.clone(), "transitions" => data.len(), "wall_s" => start.elapsed().as_secs_f64()})?;
-    let mut candidates = vec![ensemble.select(&fit.elites)?];
+    if resume {
+        ensemble.load(&ck.join("ensemble.safetensors"))?;
+    } else {
+        let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, &dcfg, &mut rng)?;
+        metrics.log("dynamics", &record! {"epochs" => fit.epochs, "holdout_mse_standardised" => fit.holdout_mse_standardised, "holdout_nll" => fit.holdout_nll, "elites" => fit.elites.clone(), "transitions" => data.len(), "wall_s" => start.elapsed().as_secs_f64()})?;
+    }
+    let mut candidates = vec![ensemble.select(&ensemble.elites())?];
+    // Generated candidates share the supervised models' architecture: they are pre-fitted to the
+    // same data and rolled out in one stacked ensemble with them.
+    let redm_cfg = rehearsal::RedmConfig { model_hidden: dcfg.hidden.clone(), ..config.redm.clone() };
+    for i in 1..=generation_epochs(cfg, done) {
+        let mut m = rehearsal::new_candidate(task, &redm_cfg, device)?;
+        m.load(&ck.join("models").join(format!("set_{i:03}.safetensors")))?;
+        candidates.push(m);
+    }
     // The stacked rollout ensemble, rebuilt only when a candidate joins (stacking copies weights).
     let mut set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
 
     let encoder = (cfg.algo != OfflineAlgo::Mopo).then_some(&config.encoder);
     let mut sac = Sac::new(o, a, task.action_bound(), &config.sac, encoder, device)?;
+    if resume {
+        sac.load(&ck.join("policy.safetensors"))?;
+    }
     let penalty = Penalty { ensemble: &ensemble, coef: cfg.penalty };
-    let planner = if cfg.algo == OfflineAlgo::RedmO {
-        let (p, report) = crate::rl::td3bc::train_offline(&t, task.action_bound(), &config.td3bc, cfg.planner_steps as i64, None, &run.child("planner")?)?;
-        metrics.log("planner", &record! {"steps" => cfg.planner_steps, "report" => serde_json::to_value(&report)?})?;
-        Some(p)
-    } else {
-        None
+    let planner = match cfg.algo {
+        OfflineAlgo::RedmO if resume => {
+            let mut p = Td3Bc::new(o, a, task.action_bound(), &config.td3bc, device)?;
+            p.load(&run.path.join("planner").join("checkpoints").join("td3bc.safetensors"))?;
+            Some(p)
+        }
+        OfflineAlgo::RedmO => {
+            let (p, report) = crate::rl::td3bc::train_offline(&t, task.action_bound(), &config.td3bc, cfg.planner_steps as i64, None, &run.child("planner")?)?;
+            metrics.log("planner", &record! {"steps" => cfg.planner_steps, "report" => serde_json::to_value(&report)?})?;
+            Some(p)
+        }
+        _ => None,
     };
     let planner_fn = |s: &Tensor| planner.as_ref().map_or_else(|| s.zeros_like(), |p: &Td3Bc| p.act_noisy(s, cfg.planner_noise));
-    // Generated candidates share the supervised models' architecture: they are pre-fitted to the
-    // same data and rolled out in one stacked ensemble with them.
-    let redm_cfg = rehearsal::RedmConfig { model_hidden: dcfg.hidden.clone(), ..config.redm.clone() };
     let real = offline_buffer(&data, &t, device);
     let mut model_buf = ReplayBuffer::new(cfg.model_buffer, o, a, device);
+    let draw_starts = || t.obs.index_select(0, &Tensor::randint(t.obs.size()[0], [cfg.rollout_batch], (Kind::Int64, device)));
+    if resume {
+        // As many rollout batches as the lost buffer held (up to its capacity).
+        let batches = done.min((cfg.model_buffer / (cfg.rollout_batch * cfg.rollout_horizon).max(1)) as usize);
+        tch::manual_seed(config.run.seed as i64 * 1_000_003 - 1);
+        for _ in 0..batches {
+            rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.rollout_horizon, Some(&penalty));
+        }
+    }
     let mut eval_env = GymEnv::for_task(task, config.run.param)?;
     let mut evals = Vec::new();
     let bar = crate::run::progress(cfg.epochs as u64, cfg.algo.name());
+    bar.set_position(done as u64);
     let n_real = ((config.sac.batch_size as f64) * cfg.real_ratio).round() as i64;
     let n_model = config.sac.batch_size - n_real;
-    for epoch in 1..=cfg.epochs {
+    for epoch in done + 1..=cfg.epochs {
+        // Reproducible per epoch, also across a resume.
+        tch::manual_seed(config.run.seed as i64 * 1_000_003 + epoch as i64);
         if cfg.algo == OfflineAlgo::RedmO && (epoch - 1) % cfg.generation_interval.max(1) == 0 {
             let guide = OfflineGuide { data: &t, planner: &planner_fn, alpha_star: cfg.alpha_star, pretrain: crate::dynamics::DynamicsConfig { members: 1, elites: 1, max_epochs: cfg.pretrain_epochs, predict_reward: false, ..dcfg.clone() }, nll_batch: config.dynamics.batch_size, seed: config.run.seed + epoch as u64 };
             let (model, gen) = rehearsal::generate_candidate(task, &redm_cfg, &sac, Some(&guide), device)?;
@@ -196,8 +275,7 @@ pub fn train(config: &Config, run: RunDir, device: Device) -> Result<OfflineResu
             candidates.push(model);
             set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
         }
-        let starts = t.obs.index_select(0, &Tensor::randint(t.obs.size()[0], [cfg.rollout_batch], (Kind::Int64, device)));
-        let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &starts, cfg.rollout_horizon, Some(&penalty));
+        let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.rollout_horizon, Some(&penalty));
         let k = sac.context_len;
         let mut last = Default::default();
         for _ in 0..cfg.sac_updates_per_epoch {
@@ -214,16 +292,15 @@ pub fn train(config: &Config, run: RunDir, device: Device) -> Result<OfflineResu
             }
             evals.push((epoch, res.mean));
             bar.set_message(format!("return {:.1}", res.mean));
-            sac.save(&run.path.join("checkpoints").join("policy.safetensors"))?;
         }
         metrics.log("epoch", &rec)?;
+        // The candidates the previous checkpoint holds: the elites' set and its generated ones.
+        let vouched = if state.iterations == 0 { 0 } else { 1 + generation_epochs(cfg, state.iterations) };
+        state.iterations = epoch;
+        state.config_hash = config.hash();
+        save_checkpoint(&run.path, &ensemble, &candidates, vouched, &sac, &state)?;
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let ck = run.path.join("checkpoints").join("models");
-    std::fs::create_dir_all(&ck)?;
-    for (i, m) in candidates.iter().enumerate() {
-        m.save(&ck.join(format!("set_{i:03}.safetensors")))?;
-    }
     Ok(OfflineResult { sac, candidates, evals, run })
 }

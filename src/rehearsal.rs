@@ -749,7 +749,7 @@ pub const CHECKPOINT_FORMAT: u32 = 1;
 #[serde(default)]
 pub struct TrainState {
     pub format: u32,
-    /// Iterations completed (candidates in the set).
+    /// Iterations completed (candidates in the set); epochs completed for an offline run.
     pub iterations: usize,
     pub redm_version: String,
     pub seed: u64,
@@ -760,12 +760,12 @@ pub struct TrainState {
 }
 
 impl TrainState {
-    fn new(config: &Config) -> TrainState {
+    pub(crate) fn new(config: &Config) -> TrainState {
         TrainState { format: CHECKPOINT_FORMAT, iterations: 0, redm_version: env!("CARGO_PKG_VERSION").into(), seed: config.run.seed, config_hash: config.hash(), architecture: config.architecture() }
     }
 
     /// Refuses a checkpoint of another format or architecture, naming the differing keys.
-    fn check(&self, config: &Config, path: &Path) -> Result<()> {
+    pub(crate) fn check(&self, config: &Config, path: &Path) -> Result<()> {
         if self.format != CHECKPOINT_FORMAT {
             bail!("{}: checkpoint format {} (redm {}), this redm reads format {CHECKPOINT_FORMAT}", path.display(), self.format, self.redm_version);
         }
@@ -810,7 +810,7 @@ fn load_models(dir: &Path, n: usize, task: Task, cfg: &RedmConfig, device: Devic
         .collect()
 }
 
-fn load_state(ck: &Path) -> Result<TrainState> {
+pub(crate) fn load_state(ck: &Path) -> Result<TrainState> {
     let path = ck.join("state.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no checkpoint", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: not a redm train state", path.display()))

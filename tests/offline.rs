@@ -64,3 +64,46 @@ fn quick_limited_data_experiment_writes_its_table() {
     }
     assert!(exp.join("summary.md").exists() && exp.join("plots/curve_hopper-random-200.png").exists());
 }
+
+/// SIGKILL in the middle of a ReDM-o run, then `--resume`: the run completes with every epoch and
+/// generation logged exactly once and all candidates on disk; another architecture is refused.
+#[test]
+fn killed_offline_run_resumes_with_its_history() {
+    let d = tempfile::tempdir().unwrap();
+    let o = redm(&["collect", "--task", "inverted-pendulum", "--kind", "random", "--out", "ip.hdf5", "--set", "collect.size=1500", "--quiet"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--dataset", "ip.hdf5", "--algo", "redm-o"];
+    args.extend(TINY);
+    args.extend(["--set", "offline.epochs=12", "--set", "offline.generation_interval=2"]);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_redm")).args(&args).current_dir(d.path()).spawn().unwrap();
+    let root = d.path().join("runs/inverted-pendulum/redm-o");
+    let start = std::time::Instant::now();
+    let run = loop {
+        let run = std::fs::read_dir(&root).ok().and_then(|mut e| e.next()).map(|e| e.unwrap().path());
+        if let Some(run) = run.filter(|r| std::fs::read_to_string(r.join("checkpoints/state.json")).is_ok_and(|t| t.contains("\"iterations\": 2"))) {
+            break run;
+        }
+        assert!(start.elapsed().as_secs() < 300, "no checkpoint after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    };
+    assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be killed");
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    let o = redm(&["train", "--resume", run.to_str().unwrap(), "--set", "dynamics.hidden=[16,16]", "--quiet"], d.path());
+    assert!(!o.status.success() && text(&o).contains("dynamics.hidden"), "{}", text(&o));
+
+    let o = redm(&["train", "--resume", run.to_str().unwrap(), "--quiet"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("resuming"), "{}", text(&o));
+    let column = |file: &str| -> Vec<String> { std::fs::read_to_string(run.join(file)).unwrap().lines().skip(1).map(|l| l.split(',').next().unwrap().to_string()).collect() };
+    assert_eq!(column("epoch.csv"), (1..=12).map(|e| e.to_string()).collect::<Vec<_>>());
+    assert_eq!(column("generation.csv"), ["1", "3", "5", "7", "9", "11"]);
+    let jsonl = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"epoch\"")).count(), 12);
+    assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"dynamics\"")).count(), 1, "the ensemble is fitted once");
+    // The elites' set and six generated candidates; the planner was trained once.
+    assert_eq!(std::fs::read_dir(run.join("checkpoints/models")).unwrap().count(), 7);
+    assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"planner\"")).count(), 1);
+    assert!(run.join("export/policy.pt").exists());
+}
