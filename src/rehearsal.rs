@@ -72,6 +72,16 @@ impl Eligibility {
 }
 
 /// How the model-generation objective of Eq. 3, max_M E[-r^c + λ r^e], is turned into PPO experience.
+/// Which iteration's policy a finished run keeps (see [`RedmConfig::final_policy`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FinalPolicy {
+    /// The last iteration's (Algorithm 4 as printed).
+    Last,
+    /// The iteration whose policy has the highest mean return over the final candidate set.
+    BestInCandidates,
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Objective {
@@ -168,6 +178,11 @@ pub struct RedmConfig {
     /// Evaluate in the real environment (return, minimal model error) every this many iterations
     /// (0: never). Training never uses what it sees there.
     pub eval_every: usize,
+    /// The policy a finished run ends with (and exports): `last`, or `best-in-candidates`, the
+    /// iteration whose policy scores best on the *final* candidate set, the objective Algorithm 3
+    /// maximises, judged on one set for all iterations. It uses no real data; every iteration's
+    /// score is logged (`selection.csv`) either way.
+    pub final_policy: FinalPolicy,
     /// PPO of model generation (the model is the agent).
     pub generator: PpoConfig,
 }
@@ -200,6 +215,7 @@ impl Default for RedmConfig {
             ablation: Ablation::None,
             objective: Objective::Eq3,
             eval_every: 1,
+            final_policy: FinalPolicy::Last,
             generator: PpoConfig { lr: 1e-3, anneal_lr: false, update_epochs: 5, minibatches: 4, hidden: vec![64, 64], ..PpoConfig::default() },
         }
     }
@@ -868,6 +884,8 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         state.check(config, &ck.join("state.json"))?;
         // The iteration in progress when the run died may have logged metrics: drop them.
         crate::run::prune_metrics(&run.path, "iteration", state.iterations as f64)?;
+        // The final selection is redone at the end.
+        crate::run::prune_metrics(&run.path, "snapshot", -1.0)?;
         sac.load(&ck.join("policy.safetensors"))?;
         models = load_models(&ck.join("models"), state.iterations, task, cfg, device)?;
         random_models = load_models(&ck.join("random_models"), state.iterations, task, cfg, device)?;
@@ -913,10 +931,52 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         state.iterations = k + 1;
         state.config_hash = config.hash();
         save_checkpoint(&run.path, &sac, &models, &random_models, &state)?;
+        let snap = snapshot_path(&run.path, k + 1);
+        std::fs::create_dir_all(snap.parent().expect("snapshots dir"))?;
+        std::fs::copy(ck.join("policy.safetensors"), &snap).with_context(|| format!("writing {}", snap.display()))?;
         bar.inc(1);
     }
     bar.finish_and_clear();
+    select_final_policy(config, &mut sac, &models, &run, &mut metrics, device)?;
     Ok(Trained { sac, models, run })
+}
+
+/// The policy after iteration `k` (1-based) of the run in `dir`.
+fn snapshot_path(dir: &Path, k: usize) -> std::path::PathBuf {
+    dir.join("checkpoints").join("snapshots").join(format!("policy_{k:03}.safetensors"))
+}
+
+/// Scores every iteration's policy on the final candidate set (mean and worst per-candidate
+/// return from the same rehearsal starts; rows of `selection.csv`) and, for
+/// `final_policy = best-in-candidates`, loads the best one into `sac` and the checkpoint.
+fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsemble], run: &RunDir, metrics: &mut MetricsWriter, device: Device) -> Result<()> {
+    let (task, cfg) = (config.run.task, &config.redm);
+    let set = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>())?;
+    tch::manual_seed(config.run.seed as i64 * 1_000_003 - 2);
+    let starts = initial_states(task, cfg, cfg.policy_rollouts.max(64), device);
+    let mut best = (f64::NEG_INFINITY, cfg.e_total);
+    let mut candidate = new_policy(config, device)?;
+    for k in 1..=cfg.e_total {
+        let path = snapshot_path(&run.path, k);
+        if !path.exists() {
+            continue; // a run started before snapshots existed
+        }
+        candidate.load(&path)?;
+        tch::manual_seed(config.run.seed as i64 * 1_000_003 - 3);
+        let returns = returns_in_models(&set, &candidate, task, &starts, cfg.horizon);
+        let mean_return = mean(&returns);
+        if mean_return > best.0 {
+            best = (mean_return, k);
+        }
+        metrics.log("selection", &record! {"snapshot" => k, "final_set_return_mean" => mean_return, "final_set_return_min" => returns.iter().copied().fold(f64::INFINITY, f64::min)})?;
+    }
+    if cfg.final_policy == FinalPolicy::BestInCandidates && best.1 != cfg.e_total {
+        eprintln!("final policy: iteration {} (mean return {:.2} over the final candidate set)", best.1, best.0);
+        let path = snapshot_path(&run.path, best.1);
+        sac.load(&path)?;
+        std::fs::copy(&path, run.path.join("checkpoints").join("policy.safetensors"))?;
+    }
+    Ok(())
 }
 
 fn mean(xs: &[f64]) -> f64 {

@@ -48,6 +48,12 @@ fn train_writes_iterations_and_resumes() {
     let iterations: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
     assert_eq!(iterations, ["1", "2"]);
     assert!(run.join("checkpoints/models/model_001.safetensors").exists());
+    // Every iteration's policy is kept and scored on the final set once (the first run's
+    // selection is redone on resume, not duplicated).
+    let sel = std::fs::read_to_string(run.join("selection.csv")).unwrap();
+    let snaps: Vec<&str> = sel.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(snaps, ["1", "2"], "{sel}");
+    assert!(run.join("checkpoints/snapshots/policy_002.safetensors").exists());
 
     // Export, then the same observations and contexts give the same actions (1e-5) from the Rust
     // policy and from the TorchScript module loaded by a separate Python process.
@@ -230,4 +236,25 @@ fn quick_zero_data_experiment_writes_table_and_figures() {
     for f in ["summary.md", "plots/figure1_relative_performance.png", "plots/figure2_min_model_error.png", "plots/figure11_learning_curves.png"] {
         assert!(exp.join(f).exists(), "{f} missing");
     }
+}
+
+/// `final_policy = best-in-candidates` ends the run with the snapshot that scores best on the final
+/// candidate set, in the checkpoint and in the export.
+#[test]
+fn best_in_candidates_keeps_the_best_scoring_snapshot() {
+    let d = tempfile::tempdir().unwrap();
+    let mut args = vec!["train", "--task", "mountain-car", "--seed", "3", "--set", "redm.e_total=3", "--set", "redm.final_policy=best-in-candidates", "--set", "redm.eval_every=0"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let run = std::fs::read_dir(d.path().join("runs/mountain-car/redm")).unwrap().next().unwrap().unwrap().path();
+    let sel = std::fs::read_to_string(run.join("selection.csv")).unwrap();
+    let header: Vec<&str> = sel.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|c| *c == "final_set_return_mean").unwrap();
+    let scores: Vec<f64> = sel.lines().skip(1).map(|l| l.split(',').nth(col).unwrap().parse().unwrap()).collect();
+    assert_eq!(scores.len(), 3, "{sel}");
+    let best = (0..3).max_by(|&i, &j| scores[i].total_cmp(&scores[j])).unwrap() + 1;
+    let policy = std::fs::read(run.join("checkpoints/policy.safetensors")).unwrap();
+    assert_eq!(policy, std::fs::read(run.join(format!("checkpoints/snapshots/policy_{best:03}.safetensors"))).unwrap(), "selected {best} of {scores:?}");
+    assert!(run.join("export/policy.pt").exists());
 }
