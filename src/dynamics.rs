@@ -447,9 +447,14 @@ impl GaussianEnsemble {
         self.member_vars().iter().map(|(_, v)| v.detach().copy()).collect()
     }
 
-    /// Saves weights, log-variance bounds, scaler and elites as safetensors.
+    /// Saves weights, log-variance bounds, scaler and elites as safetensors, atomically (temp
+    /// file, fsync, rename), so a kill leaves the previous file or none.
     pub fn save(&self, path: &Path) -> Result<()> {
-        self.vs.save(path).with_context(|| format!("saving dynamics model to {}", path.display()))
+        // tch picks the format by extension: the temp file must end in .safetensors too.
+        let tmp = path.with_extension("tmp.safetensors");
+        self.vs.save(&tmp).with_context(|| format!("saving dynamics model to {}", tmp.display()))?;
+        std::fs::File::open(&tmp)?.sync_all()?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
     }
 
     /// Loads what `save` wrote into a model built with the same config.

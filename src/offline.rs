@@ -146,15 +146,6 @@ pub struct OfflineResult {
     pub run: RunDir,
 }
 
-/// Writes `model` to `path` atomically (a kill leaves the previous file or none).
-fn save_model_atomic(model: &GaussianEnsemble, path: &Path) -> Result<()> {
-    // tch picks the format by extension: the temp file must end in .safetensors too.
-    let tmp = path.with_extension("tmp.safetensors");
-    model.save(&tmp)?;
-    std::fs::File::open(&tmp)?.sync_all()?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
-}
-
 /// Checkpoint after an epoch: the supervised ensemble, the candidate sets (`models/set_000` the
 /// elites, then one file per generated candidate), the policy, and the state last, so a kill at
 /// any moment leaves the previous epoch's checkpoint loadable.
@@ -163,12 +154,12 @@ fn save_checkpoint(dir: &Path, ensemble: &GaussianEnsemble, candidates: &[Gaussi
     std::fs::create_dir_all(ck.join("models"))?;
     let ens = ck.join("ensemble.safetensors");
     if !ens.exists() {
-        save_model_atomic(ensemble, &ens)?;
+        ensemble.save(&ens)?;
     }
     // Candidates are fixed once made; those the previous state does not vouch for (`vouched`
     // first ones do) may be stale leftovers of a kill between a model file and the state.
     for (i, m) in candidates.iter().enumerate().skip(vouched) {
-        save_model_atomic(m, &ck.join("models").join(format!("set_{i:03}.safetensors")))?;
+        m.save(&ck.join("models").join(format!("set_{i:03}.safetensors")))?;
     }
     sac.save(&ck.join("policy.safetensors"))?;
     crate::checkpoint::write_atomic(&ck.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())

@@ -71,7 +71,6 @@ impl Eligibility {
     }
 }
 
-/// How the model-generation objective of Eq. 3, max_M E[-r^c + λ r^e], is turned into PPO experience.
 /// Which iteration's policy a finished run keeps (see [`RedmConfig::final_policy`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -82,6 +81,7 @@ pub enum FinalPolicy {
     BestInCandidates,
 }
 
+/// How the model-generation objective of Eq. 3, max_M E[-r^c + λ r^e], is turned into PPO experience.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Objective {
