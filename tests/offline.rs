@@ -2,6 +2,8 @@
 //! data, `redm train --dataset` runs each algorithm end to end, bad data is refused with the file
 //! named, and the quick limited-data experiment writes its table. Pipeline checks, not scores.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -76,16 +78,7 @@ fn killed_offline_run_resumes_with_its_history() {
     args.extend(TINY);
     args.extend(["--set", "offline.epochs=12", "--set", "offline.generation_interval=2"]);
     let mut child = Command::new(env!("CARGO_BIN_EXE_redm")).args(&args).current_dir(d.path()).spawn().unwrap();
-    let root = d.path().join("runs/inverted-pendulum/redm-o");
-    let start = std::time::Instant::now();
-    let run = loop {
-        let run = std::fs::read_dir(&root).ok().and_then(|mut e| e.next()).map(|e| e.unwrap().path());
-        if let Some(run) = run.filter(|r| std::fs::read_to_string(r.join("checkpoints/state.json")).is_ok_and(|t| t.contains("\"iterations\": 2"))) {
-            break run;
-        }
-        assert!(start.elapsed().as_secs() < 300, "no checkpoint after 300 s");
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    };
+    let run = common::wait_for_checkpoint(&d.path().join("runs/inverted-pendulum/redm-o"), 2, 5);
     assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be killed");
     child.kill().unwrap();
     child.wait().unwrap();

@@ -2,6 +2,8 @@
 //! checkpoints, `--resume` continues a run, and the quick zero-data experiment produces its table
 //! and figures. These check the pipeline, not the score (scores come from `redm experiment`).
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -148,16 +150,7 @@ fn killed_run_resumes_with_its_history() {
     let mut args = vec!["train", "--task", "inverted-pendulum", "--seed", "2", "--set", "redm.e_total=4"];
     args.extend(TINY);
     let mut child = Command::new(env!("CARGO_BIN_EXE_redm")).args(&args).current_dir(d.path()).spawn().unwrap();
-    let root = d.path().join("runs/inverted-pendulum/redm");
-    let start = std::time::Instant::now();
-    let run = loop {
-        let state = std::fs::read_dir(&root).ok().and_then(|mut e| e.next()).map(|e| e.unwrap().path());
-        if let Some(run) = state.filter(|r| std::fs::read_to_string(r.join("checkpoints/state.json")).is_ok_and(|t| t.contains("\"iterations\": 1"))) {
-            break run;
-        }
-        assert!(start.elapsed().as_secs() < 300, "no checkpoint after 300 s");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    };
+    let run = common::wait_for_checkpoint(&d.path().join("runs/inverted-pendulum/redm"), 1, 20);
     // Somewhere inside iteration 2.
     std::thread::sleep(std::time::Duration::from_millis(300));
     assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be killed");

@@ -1,0 +1,19 @@
+//! Helpers shared by the integration tests (each test file is its own crate: `mod common;`).
+
+use std::path::{Path, PathBuf};
+
+/// Waits (polling every `poll_ms`, at most 300 s) until the first run directory under `root` has a
+/// checkpoint whose state reports `iterations` finished iterations (epochs for offline runs), and
+/// returns that run directory.
+pub fn wait_for_checkpoint(root: &Path, iterations: usize, poll_ms: u64) -> PathBuf {
+    let start = std::time::Instant::now();
+    let needle = format!("\"iterations\": {iterations}");
+    loop {
+        let run = std::fs::read_dir(root).ok().and_then(|mut e| e.next()).map(|e| e.unwrap().path());
+        if let Some(run) = run.filter(|r| std::fs::read_to_string(r.join("checkpoints/state.json")).is_ok_and(|t| t.contains(&needle))) {
+            return run;
+        }
+        assert!(start.elapsed().as_secs() < 300, "no checkpoint after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(poll_ms));
+    }
+}
