@@ -144,12 +144,14 @@ class SelfAttention(nn.Module):
         self.proj = nn.Linear(d, d)
         self.heads = heads
 
-    def forward(self, x, allowed):
+    def forward(self, x, allowed, last_only=False):
         n, l, d = x.shape
         # The 3d outputs of qkv are [q | k | v], each split into heads.
         q, k, v = self.qkv(x).view(n, l, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        if last_only:
+            q, allowed = q[:, :, -1:], allowed[:, :, -1:]
         att = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
-        return self.proj(att.transpose(1, 2).reshape(n, l, d))
+        return self.proj(att.transpose(1, 2).reshape(n, q.shape[2], d))
 
 
 class FeedForward(nn.Module):
@@ -172,8 +174,10 @@ class Block(nn.Module):
         self.ln2 = nn.LayerNorm(d, eps=1e-5)
         self.mlp = FeedForward(d)
 
-    def forward(self, x, allowed):
-        x = x + self.attn(self.ln1(x), allowed)
+    def forward(self, x, allowed, last_only=False):
+        """With `last_only` only the last slot queries and its row alone is returned, [N, 1, d]
+        (the encoder's final block: the same values as the full block's last row)."""
+        x = (x[:, -1:] if last_only else x) + self.attn(self.ln1(x), allowed, last_only)
         return x + self.mlp(self.ln2(x))
 
 
@@ -200,9 +204,9 @@ class TransformerEncoder(nn.Module):
         eye = torch.eye(k + 1, dtype=torch.bool, device=window.device)
         allowed = ((causal[None] & key_valid[:, None, :]) | eye[None])[:, None]
         h = tokens
-        for block in self.blocks:
-            h = block(h, allowed)
-        return torch.tanh(self.head(self.ln_f(h[:, k])))
+        for i, block in enumerate(self.blocks):
+            h = block(h, allowed, last_only=i + 1 == len(self.blocks))
+        return torch.tanh(self.head(self.ln_f(h[:, -1])))
 
 
 class GruEncoder(nn.Module):

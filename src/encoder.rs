@@ -105,15 +105,19 @@ impl Block {
         }
     }
 
-    /// Pre-LN block; `allowed` is the boolean attention mask [N, 1, L, L].
-    fn forward(&self, x: &Tensor, allowed: &Tensor) -> Tensor {
+    /// Pre-LN block; `allowed` is the boolean attention mask [N, 1, L, L]. With `last_only` only
+    /// the last slot (the readout) queries, and the block returns its row alone, [N, 1, d]: the
+    /// encoder's final block needs no other output, and the feed-forward then runs on one token
+    /// instead of L (the same values as the full block's last row).
+    fn forward(&self, x: &Tensor, allowed: &Tensor, last_only: bool) -> Tensor {
         // The batch size stays symbolic (-1) so a traced TorchScript export works for any batch.
         let (_, l, d) = x.size3().expect("[N, L, d]");
         let hd = d / self.heads;
         let qkv = self.qkv.forward(&self.ln1.forward(x)).view([-1, l, 3, self.heads, hd]).permute([2, 0, 3, 1, 4]);
         let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
-        let att = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(allowed), 0.0, false, None, false);
-        let x = x + self.proj.forward(&att.transpose(1, 2).reshape([-1, l, d]));
+        let (q, allowed, x, lq) = if last_only { (q.narrow(2, l - 1, 1), allowed.narrow(2, l - 1, 1), x.narrow(1, l - 1, 1), 1) } else { (q, allowed.shallow_clone(), x.shallow_clone(), l) };
+        let att = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(&allowed), 0.0, false, None, false);
+        let x = x + self.proj.forward(&att.transpose(1, 2).reshape([-1, lq, d]));
         let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)).gelu("none"));
         x + h
     }
@@ -160,10 +164,11 @@ impl TransformerEncoder {
         let eye = Tensor::eye(l, (Kind::Bool, dev));
         let allowed = causal.unsqueeze(0).logical_and(&key_valid.unsqueeze(1)).logical_or(&eye.unsqueeze(0)).unsqueeze(1);
         let mut h = tokens;
-        for b in &self.blocks {
-            h = b.forward(&h, &allowed);
+        for (i, b) in self.blocks.iter().enumerate() {
+            h = b.forward(&h, &allowed, i + 1 == self.blocks.len());
         }
-        self.head.forward(&self.ln_f.forward(&h.select(1, k))).tanh()
+        // The last block returns the readout row alone; without blocks it is the last of the tokens.
+        self.head.forward(&self.ln_f.forward(&h.select(1, -1))).tanh()
     }
 }
 
@@ -236,15 +241,31 @@ mod tests {
     use tch::Device;
 
     fn encoders() -> Vec<(nn::VarStore, ContextEncoder)> {
-        [EncoderKind::Transformer, EncoderKind::Gru]
+        // The two-block Transformer also runs a full (every-slot) block before the last one.
+        [(EncoderKind::Transformer, 1), (EncoderKind::Transformer, 2), (EncoderKind::Gru, 1)]
             .into_iter()
-            .map(|kind| {
+            .map(|(kind, layers)| {
                 let vs = nn::VarStore::new(Device::Cpu);
-                let cfg = EncoderConfig { kind, context_len: 4, gru_hidden: 16, d_model: 16, heads: 2, ..Default::default() };
+                let cfg = EncoderConfig { kind, context_len: 4, gru_hidden: 16, d_model: 16, heads: 2, layers, ..Default::default() };
                 let e = ContextEncoder::new(vs.root() / "encoder", 5, &cfg);
                 (vs, e)
             })
             .collect()
+    }
+
+    #[test]
+    fn a_last_only_block_gives_the_full_blocks_last_row() {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let block = Block::new(vs.root() / "b", 8, 2);
+        let x = Tensor::randn([4, 6, 8], (Kind::Float, Device::Cpu));
+        let allowed = Tensor::rand([4, 1, 6, 6], (Kind::Float, Device::Cpu)).gt(0.4).logical_or(&Tensor::eye(6, (Kind::Bool, Device::Cpu)));
+        let full = block.forward(&x, &allowed, false);
+        let last = block.forward(&x, &allowed, true);
+        assert_eq!(last.size(), [4, 1, 8]);
+        assert!(bool::try_from(last.allclose(&full.narrow(1, 5, 1), 1e-6, 1e-6, false)).unwrap());
+        // The other rows differ from it (the comparison can fail).
+        assert!(!bool::try_from(last.allclose(&full.narrow(1, 4, 1), 1e-3, 1e-3, false)).unwrap());
     }
 
     #[test]

@@ -215,11 +215,10 @@ impl EnsembleLinear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        if x.dim() == 2 {
-            x.matmul(&self.weight) + &self.bias
-        } else {
-            self.bias.baddbmm(x, &self.weight, 1.0, 1.0)
-        }
+        // A shared [B, in] input is expanded (a view) rather than broadcast by `matmul`, which
+        // copies it per member and adds the bias in a second pass (2x slower for a planner batch).
+        let x = if x.dim() == 2 { x.expand([self.weight.size()[0], -1, -1], false) } else { x.shallow_clone() };
+        self.bias.baddbmm(&x, &self.weight, 1.0, 1.0)
     }
 
     /// Forward of one member only (for tests and single-model rollouts).

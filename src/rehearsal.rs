@@ -306,24 +306,30 @@ enum Behaviour<'a> {
     Uniform { per_state: i64, min_scale: f64 },
     /// ReDM-o's planner π_b (noisy, so that N trajectories differ).
     Planner(&'a dyn Fn(&Tensor) -> Tensor),
+    /// Actions drawn in advance, one `[R, a]` tensor per step (uniform draws of a chunked planner).
+    Given(&'a [Tensor]),
 }
 
 impl Behaviour<'_> {
-    fn act(self, task: Task, s: &Tensor, win: &ContextWindow) -> Tensor {
+    /// The actions at step `t` from states `s`.
+    fn act(self, task: Task, s: &Tensor, win: &ContextWindow, t: usize) -> Tensor {
         match self {
             Behaviour::Policy(sac) => sac.act(s, Some((&win.window, &win.valid)), false),
             Behaviour::Planner(f) => f(s),
-            Behaviour::Uniform { per_state, min_scale } => {
-                let (rows, device) = (s.size()[0], s.device());
-                let u = (Tensor::rand([rows, task.act_dim() as i64], (Kind::Float, device)) * 2.0 - 1.0) * task.action_bound();
-                if min_scale >= 1.0 {
-                    return u;
-                }
-                let j = Tensor::arange(rows, (Kind::Int64, device)).remainder(per_state).to_kind(Kind::Float) / (per_state - 1).max(1) as f64;
-                u * (j * min_scale.ln()).exp().unsqueeze(-1)
-            }
+            Behaviour::Given(actions) => actions[t].shallow_clone(),
+            Behaviour::Uniform { per_state, min_scale } => uniform_actions(task, s.size()[0], per_state, min_scale, s.device()),
         }
     }
+}
+
+/// `rows` uniform actions of [`Behaviour::Uniform`].
+fn uniform_actions(task: Task, rows: i64, per_state: i64, min_scale: f64, device: Device) -> Tensor {
+    let u = (Tensor::rand([rows, task.act_dim() as i64], (Kind::Float, device)) * 2.0 - 1.0) * task.action_bound();
+    if min_scale >= 1.0 {
+        return u;
+    }
+    let j = Tensor::arange(rows, (Kind::Int64, device)).remainder(per_state).to_kind(Kind::Float) / (per_state - 1).max(1) as f64;
+    u * (j * min_scale.ln()).exp().unsqueeze(-1)
 }
 
 /// One batch of H-step rollouts in candidate models; time-major lists of `[B, ·]` tensors.
@@ -385,7 +391,7 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, who: Behaviour, task: Task
         let scale = models.delta_scale();
         let mut r = Rollout { obs: vec![], act: vec![], next_obs: vec![], y: vec![], model_log_prob: vec![], reward: vec![], terminal: vec![], alive: vec![], windows_after: vec![], final_action: Tensor::new() };
         for t in 0..horizon {
-            let act = who.act(task, &s, &win);
+            let act = who.act(task, &s, &win, t as usize);
             let (mean, logvar) = models.forward(&s.view([m, per_model, o]), &act.view([m, per_model, a]));
             let log_std = &logvar * 0.5;
             let eps = noise.map_or_else(|| mean.randn_like(), |z| z[t as usize].view([m, per_model, o]));
@@ -409,7 +415,7 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, who: Behaviour, task: Task
             alive = &alive * (1.0 - term.to_kind(Kind::Float));
             s = s_next;
         }
-        r.final_action = who.act(task, &s, &win);
+        r.final_action = who.act(task, &s, &win, horizon as usize);
         r
     })
 }
@@ -422,8 +428,8 @@ fn branch_return(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor
     let mut alive = live.shallow_clone();
     let mut ret = live.zeros_like();
     let mut disc = 1.0;
-    for eps in noise {
-        let act = who.act(task, &s, &win);
+    for (t, eps) in noise.iter().enumerate() {
+        let act = who.act(task, &s, &win, t);
         let sn = task.clip_to_bounds(&model.step_with_noise(&s, &act, eps).select(0, 0));
         ret += task.reward(&s, &act, &sn) * &alive * disc;
         alive = &alive * task.terminal(&sn).logical_not().to_kind(Kind::Float);
@@ -434,6 +440,37 @@ fn branch_return(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor
         s = sn;
     }
     ret
+}
+
+/// States per chunk of branch work: the branches of this many rows at a time keep the candidate's
+/// activations in cache (the planner's [N·H·B, 64] batch in one piece is memory-bound, ~1.7x slower).
+const BRANCH_CHUNK_ROWS: i64 = 8192;
+
+/// Returns of `k` branches from each row of `s` [R, o] ([`branch_return`] on the rows repeated `k`
+/// times, one chunk of rows at a time), [R, k]. Every branch from a row sees that row's model noise
+/// `noise[t]` [R, o]; `window` holds the policy's context windows at `s` for policy branches.
+/// Uniform actions are drawn for all rows before chunking, in the order one batch would draw them.
+#[allow(clippy::too_many_arguments)]
+fn branch_returns(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor, k: i64, who: Behaviour, window: Option<(&Tensor, &Tensor)>, noise: &[Tensor], gamma: f64) -> Tensor {
+    let rows = s.size()[0];
+    let drawn: Vec<Tensor> = match who {
+        Behaviour::Uniform { per_state, min_scale } => noise.iter().map(|_| uniform_actions(task, rows * k, per_state, min_scale, s.device())).collect(),
+        _ => vec![],
+    };
+    let per_chunk = (BRANCH_CHUNK_ROWS / k).max(1);
+    let parts: Vec<Tensor> = (0..rows)
+        .step_by(per_chunk as usize)
+        .map(|start| {
+            let n = per_chunk.min(rows - start);
+            let part = |t: &Tensor| t.narrow(0, start, n).repeat_interleave_self_int(k, 0, None);
+            let eps: Vec<Tensor> = noise.iter().map(part).collect();
+            let given: Vec<Tensor> = drawn.iter().map(|a| a.narrow(0, start * k, n * k)).collect();
+            let who = if drawn.is_empty() { who } else { Behaviour::Given(&given) };
+            let win = window.map_or_else(|| ContextWindow::new(1, 0, 1, s.device()), |(w, v)| ContextWindow { window: part(w), valid: part(v) });
+            branch_return(model, task, &part(s), &part(live), who, win, &eps, gamma).view([n, k])
+        })
+        .collect();
+    Tensor::cat(&parts, 0)
 }
 
 /// Model-generation reward terms for every step of a rollout in `model` (E = 1).
@@ -458,18 +495,12 @@ fn model_reward(model: &GaussianEnsemble, r: &Rollout, sac: &Sac, planner: Behav
         let live = Tensor::stack(&r.terminal, 0).logical_not().view([rows]).to_kind(Kind::Float);
         let steps = cfg.rc_horizon.max(cfg.planner_horizon);
         let noise: Vec<Tensor> = (0..steps).map(|_| Tensor::randn([rows, o], (Kind::Float, next.device()))).collect();
-        let rep = |t: &Tensor, k: i64| t.repeat_interleave_self_int(k, 0, None);
-        let branches = |k: i64, len: i64, who: Behaviour, win: ContextWindow| {
-            let eps: Vec<Tensor> = noise[..len as usize].iter().map(|e| rep(e, k)).collect();
-            branch_return(model, task, &rep(&next, k), &rep(&live, k), who, win, &eps, cfg.planner_gamma).view([rows, k])
-        };
-        let c = cfg.rc_samples;
+        let branches = |k: i64, len: i64, who: Behaviour, window: Option<(&Tensor, &Tensor)>| branch_returns(model, task, &next, &live, k, who, window, &noise[..len as usize], cfg.planner_gamma);
         let stack = |i: usize| Tensor::stack(&r.windows_after.iter().map(|w| if i == 0 { w.0.shallow_clone() } else { w.1.shallow_clone() }).collect::<Vec<_>>(), 0);
         let (window, valid) = (stack(0), stack(1));
-        let win = ContextWindow { window: rep(&window.view([rows, window.size()[2], window.size()[3]]), c), valid: rep(&valid.view([rows, valid.size()[2]]), c) };
-        let rc = branches(c, cfg.rc_horizon, Behaviour::Policy(sac), win).mean_dim(1, false, Kind::Float);
-        let none = ContextWindow::new(1, 0, 1, next.device());
-        let re = cfg.eligibility.aggregate(&branches(cfg.planner_trajectories, cfg.planner_horizon, planner, none));
+        let (window, valid) = (window.view([rows, window.size()[2], window.size()[3]]), valid.view([rows, valid.size()[2]]));
+        let rc = branches(cfg.rc_samples, cfg.rc_horizon, Behaviour::Policy(sac), Some((&window, &valid))).mean_dim(1, false, Kind::Float);
+        let re = cfg.eligibility.aggregate(&branches(cfg.planner_trajectories, cfg.planner_horizon, planner, None));
         ModelReward { rc: rc.view([h, n]), re: re.view([h, n]) }
     })
 }
@@ -1071,11 +1102,35 @@ mod tests {
     }
 
     #[test]
+    fn chunked_planner_branches_equal_one_batch() {
+        let cfg = RedmConfig { model_gain: vec![20.0], ..RedmConfig::default() };
+        let task = Task::InvertedPendulum;
+        let m = new_candidate(task, &cfg, Device::Cpu).unwrap();
+        // 300 states x 50 branches = 15000 rows: two chunks.
+        let (rows, k) = (300, 50);
+        let s = Tensor::randn([rows, 4], (Kind::Float, Device::Cpu)) * 0.05;
+        let live = Tensor::rand([rows], (Kind::Float, Device::Cpu)).gt(0.1).to_kind(Kind::Float);
+        let noise: Vec<Tensor> = (0..3).map(|_| Tensor::randn([rows, 4], (Kind::Float, Device::Cpu))).collect();
+        let who = Behaviour::Uniform { per_state: k, min_scale: 0.1 };
+        tch::manual_seed(7);
+        let chunked = branch_returns(&m, task, &s, &live, k, who, None, &noise, 0.99);
+        tch::manual_seed(7);
+        let actions: Vec<Tensor> = noise.iter().map(|_| uniform_actions(task, rows * k, k, 0.1, Device::Cpu)).collect();
+        let rep = |t: &Tensor| t.repeat_interleave_self_int(k, 0, None);
+        let eps: Vec<Tensor> = noise.iter().map(rep).collect();
+        let whole = branch_return(&m, task, &rep(&s), &rep(&live), Behaviour::Given(&actions), ContextWindow::new(1, 0, 1, Device::Cpu), &eps, 0.99).view([rows, k]);
+        assert_eq!(chunked.size(), [rows, k]);
+        assert!(bool::try_from(chunked.allclose(&whole, 1e-5, 1e-5, false)).unwrap());
+        // The returns vary across branches (the comparison is not of constants).
+        assert!(f64::try_from(whole.std(true)).unwrap() > 0.1);
+    }
+
+    #[test]
     fn planner_ranges_are_log_spaced_per_state() {
         let task = Task::InvertedPendulum;
         let s = Tensor::zeros([4000, 4], (Kind::Float, Device::Cpu));
         let none = ContextWindow::new(1, 0, 1, Device::Cpu);
-        let a = Behaviour::Uniform { per_state: 4, min_scale: 0.001 }.act(task, &s, &none).view([1000, 4]).abs();
+        let a = Behaviour::Uniform { per_state: 4, min_scale: 0.001 }.act(task, &s, &none, 0).view([1000, 4]).abs();
         let max: Vec<f32> = Vec::try_from(a.amax(&[0i64][..], false)).unwrap();
         // Ranges 3, 0.3, 0.03, 0.003: each column's largest |a| is just under its range.
         for (j, m) in max.iter().enumerate() {
@@ -1083,7 +1138,7 @@ mod tests {
             assert!(*m <= range * 1.0001 && *m > 0.9 * range, "row {j}: max |a| {m}, range {range}");
         }
         // min_scale 1: every row uses the full range (the paper's random policy).
-        let full: Vec<f32> = Vec::try_from(Behaviour::Uniform { per_state: 4, min_scale: 1.0 }.act(task, &s, &none).view([1000, 4]).abs().amax(&[0i64][..], false)).unwrap();
+        let full: Vec<f32> = Vec::try_from(Behaviour::Uniform { per_state: 4, min_scale: 1.0 }.act(task, &s, &none, 0).view([1000, 4]).abs().amax(&[0i64][..], false)).unwrap();
         assert!(full.iter().all(|m| *m > 2.7), "{full:?}");
     }
 

@@ -33,6 +33,8 @@ from context_sac import encoder, sample  # noqa: E402
 from redm_policy import TanhGaussianActor  # noqa: E402
 
 LOG_2PI = math.log(2 * math.pi)
+# redm's `rehearsal::BRANCH_CHUNK_ROWS`: branch rows per chunk of planner work (keeps it in cache).
+BRANCH_CHUNK_ROWS = 8192
 
 
 class Task:
@@ -81,7 +83,8 @@ class Candidate(nn.Module):
     def forward(self, s, a):
         h = (torch.cat([s, a], -1) - self.mu) / self.std
         for i, (w, b) in enumerate(zip(self.w, self.b)):
-            h = h.matmul(w) + b if h.dim() == 2 else torch.baddbmm(b, h, w)
+            # A shared [B, in] input is expanded for every member, as redm's `EnsembleLinear`.
+            h = torch.baddbmm(b, h.expand(w.shape[0], -1, -1) if h.dim() == 2 else h, w)
             if i + 1 < len(self.w):
                 h = nn.functional.silu(h)
         mean, logvar = h[..., : self.o], h[..., self.o :]
@@ -146,30 +149,39 @@ def collect_epoch(task, cfg, policy, model, value):
         noise = [torch.randn(rows, o) for _ in range(max(cfg["rc_horizon"], cfg["planner_horizon"]))]
 
         def branches(reps, steps, act_fn, win):
-            s, alive = nxt.repeat_interleave(reps, 0), live.repeat_interleave(reps, 0)
-            ret, disc = torch.zeros_like(alive), 1.0
-            for eps in noise[:steps]:
-                act = act_fn(s, win)
-                sn = task.clip(model.step_with_noise(s, act, eps.repeat_interleave(reps, 0))[0])
-                ret += task.reward(s, act, sn) * alive * disc
-                alive = alive * (~task.terminal(sn)).float()
-                if win is not None:
-                    win.push(features(s, act, sn))
-                disc *= cfg["planner_gamma"]
-                s = sn
-            return ret.view(rows, reps)
+            # As redm's `branch_returns`: uniform actions (act_fn taking a row count) are drawn for
+            # all rows first, then the branches of BRANCH_CHUNK_ROWS rows run one chunk at a time.
+            drawn = [act_fn(rows * reps) for _ in range(steps)] if win is None else None
+            per = max(BRANCH_CHUNK_ROWS // reps, 1)
+            out = []
+            for start in range(0, rows, per):
+                part = lambda t: t[start : start + per].repeat_interleave(reps, 0)  # noqa: E731
+                s, alive = part(nxt), part(live)
+                w = None if win is None else Window(0, 0, 0, part(win[0]), part(win[1]))
+                ret, disc = torch.zeros_like(alive), 1.0
+                for t, eps in enumerate(noise[:steps]):
+                    act = drawn[t][start * reps : start * reps + s.shape[0]] if drawn else act_fn(s, w)
+                    sn = task.clip(model.step_with_noise(s, act, part(eps))[0])
+                    ret += task.reward(s, act, sn) * alive * disc
+                    alive = alive * (~task.terminal(sn)).float()
+                    if w is not None:
+                        w.push(features(s, act, sn))
+                    disc *= cfg["planner_gamma"]
+                    s = sn
+                out.append(ret.view(-1, reps))
+            return torch.cat(out)
 
         c = cfg["rc_samples"]
-        rc_win = Window(0, 0, 0, torch.stack(r["win"]).view(rows, k, -1).repeat_interleave(c, 0), torch.stack(r["valid"]).view(rows, k).repeat_interleave(c, 0))
+        rc_win = (torch.stack(r["win"]).view(rows, k, -1), torch.stack(r["valid"]).view(rows, k))
         rc = branches(c, cfg["rc_horizon"], policy.act, rc_win).mean(1)
         per_state, min_scale = cfg["planner_trajectories"], cfg["planner_min_scale"]
 
-        def uniform(s, _):
+        def uniform(n_rows):
             # redm's multi-scale planner: row j of a state's N draws from ±bound·min_scale^(j/(N-1)).
-            u = (torch.rand(s.shape[0], task.a) * 2 - 1) * task.bound
+            u = (torch.rand(n_rows, task.a) * 2 - 1) * task.bound
             if min_scale >= 1.0:
                 return u
-            j = torch.arange(s.shape[0]).remainder(per_state).float() / max(per_state - 1, 1)
+            j = torch.arange(n_rows).remainder(per_state).float() / max(per_state - 1, 1)
             return u * (j * math.log(min_scale)).exp()[:, None]
 
         re = branches(per_state, cfg["planner_horizon"], uniform, None).amax(1)
