@@ -35,7 +35,10 @@ peak = f"{float(peak):.0f}" if peak else "n/a"
 res = lambda tag, p, s: json.load(open(f"{tmp}/{tag}_{p}_{s}.json"))
 def ms(xs): return f"{st.mean(xs):.1f} ± {st.pstdev(xs):.1f}"
 import tomllib
-redm_cfg = tomllib.load(open(f"{run}/config.toml", "rb")).get("redm", {})
+resolved = tomllib.load(open(f"{run}/config.toml", "rb"))
+redm_cfg = resolved.get("redm", {})
+threads = resolved.get("run", {}).get("threads", 0)
+threads = "all cores' LibTorch threads" if threads == 0 else f"{threads} LibTorch thread{'s' if threads > 1 else ''}"
 kind = {"random-models": ("the M^random ablation (zero data)", "random candidate models (no generation)"),
         "no-diversity": ("ReDM without diversity (zero data)", "generated candidate models"),
         "no-eligibility": ("ReDM without eligibility (zero data)", "generated candidate models")}.get(
@@ -46,7 +49,7 @@ lines = [f"# `{pathlib.Path(out).name}`: {kind[0]} on {task}", "",
          f"models/{pathlib.Path(out).name}/policy.pt --task {task} --param P`, or in Python with",
          "`scripts/redm_policy.py` (`RedmPolicy`).", "",
          "Trained with:", "", "```", cmd, "```", "",
-         f"Training wall time {wall:.0f} s, peak RSS {peak} MiB (2-core machine, 1 LibTorch thread); {len(rows)} iterations",
+         f"Training wall time {wall:.0f} s, peak RSS {peak} MiB (2-core machine, {threads}); {len(rows)} iterations",
          f"(candidate models). The resolved config is `config.toml` here.", "",
          f"## Real returns (deterministic policy, {episodes} episodes per evaluation seed)", "",
          "| parameter | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std over seeds | random policy |",

@@ -241,6 +241,22 @@ fn flop_rate(flops: f64, redm: f64, reference: f64, peak: &[f64], reference_peak
     (notes, m)
 }
 
+/// Notes and JSON fields of the bound that matrix products put on any speed-up: the reference's
+/// `gemm_ms` per call (torch.profiler self time of mm / addmm / bmm / baddbmm) against its whole
+/// time per call at `reference` calls/s. With the same GEMM kernels (redm and PyTorch share
+/// LibTorch's), no implementation of the same computation beats the reference by more than the
+/// ratio of the two, however little else it spends.
+fn gemm_bound(reference: f64, gemm_ms: f64, unit: &str) -> (String, Map<String, Value>) {
+    let total_ms = 1e3 / reference;
+    let bound = total_ms / gemm_ms;
+    let notes = format!("the reference spends {gemm_ms:.2} of its {total_ms:.2} ms per {unit} in matrix products (profiler), so on the same GEMM kernels no implementation can be more than {bound:.2}x the reference");
+    let mut m = Map::new();
+    m.insert("reference_gemm_ms".into(), json!(gemm_ms));
+    m.insert("reference_ms".into(), json!(total_ms));
+    m.insert("speedup_bound".into(), json!(bound));
+    (notes, m)
+}
+
 /// SAC update (batch 256, 256x256 MLPs, HalfCheetah dims) against `scripts/bench/sac_update.py`.
 pub fn measure_sac_update(updates: usize, repeats: usize, device: Device) -> Result<Comparison> {
     cpu_only(device)?;
@@ -255,13 +271,15 @@ pub fn measure_sac_update(updates: usize, repeats: usize, device: Device) -> Res
     let py = run_reference("sac_update.py", &["--updates".into(), updates.to_string(), "--repeats".into(), repeats.to_string()], Some(threads()))?;
     let pytorch: Vec<f64> = field(&py, "updates_per_s")?;
     let flops = sac_update_flops(o, a, &cfg.hidden, cfg.batch_size);
-    let (notes, extra) = flop_rate(flops, median(&redm), median(&pytorch), &peak, &field::<Vec<f64>>(&py, "matmul_gflops")?, "update");
+    let (notes, mut extra) = flop_rate(flops, median(&redm), median(&pytorch), &peak, &field::<Vec<f64>>(&py, "matmul_gflops")?, "update");
+    let (bound, bound_extra) = gemm_bound(median(&pytorch), field(&py, "gemm_ms")?, "update");
+    extra.extend(bound_extra);
     Ok(Comparison {
         kernel: "SAC update, batch 256, 256x256, obs 17 / act 6".into(),
         unit: "updates/s",
         redm,
         reference: Some(("eager PyTorch, CleanRL-style".into(), pytorch)),
-        notes: notes + "; the reference also takes the critics' weight gradients in the actor step (CleanRL), uncounted",
+        notes: format!("{notes}; the reference also takes the critics' weight gradients in the actor step (CleanRL), uncounted; {bound}"),
         extra,
     })
 }
@@ -302,20 +320,24 @@ pub fn measure_context_sac(updates: usize, repeats: usize, device: Device) -> Re
     let spec: Vec<Value> = configs.iter().map(|(t, e)| json!({"obs": t.obs_dim(), "act": t.act_dim(), "bound": t.action_bound(), "encoder": e})).collect();
     let py = run_reference("context_sac.py", &["--spec".into(), json!(spec).to_string(), "--updates".into(), updates.to_string(), "--repeats".into(), repeats.to_string()], Some(threads()))?;
     let pytorch: Vec<Vec<f64>> = field(&py, "updates_per_s")?;
-    if pytorch.len() != configs.len() {
+    let gemm: Vec<f64> = field(&py, "gemm_ms")?;
+    if pytorch.len() != configs.len() || gemm.len() != configs.len() {
         bail!("context_sac.py returned {} configs, expected {}", pytorch.len(), configs.len());
     }
     Ok(configs
         .iter()
         .zip(redm)
-        .zip(pytorch)
-        .map(|(((task, enc), redm), py)| Comparison {
-            kernel: format!("context-SAC update, {} encoder, batch 256, 256x256, {task} obs {} / act {}", encoder_label(enc), task.obs_dim(), task.act_dim()),
-            unit: "updates/s",
-            redm,
-            reference: Some(("eager PyTorch, same architecture and update".into(), py)),
-            notes: "encoder trained by the critic loss, Polyak target encoder, actor reads z detached".into(),
-            extra: Map::new(),
+        .zip(pytorch.into_iter().zip(gemm))
+        .map(|(((task, enc), redm), (py, gemm_ms))| {
+            let (bound, extra) = gemm_bound(median(&py), gemm_ms, "update");
+            Comparison {
+                kernel: format!("context-SAC update, {} encoder, batch 256, 256x256, {task} obs {} / act {}", encoder_label(enc), task.obs_dim(), task.act_dim()),
+                unit: "updates/s",
+                redm,
+                reference: Some(("eager PyTorch, same architecture and update".into(), py)),
+                notes: format!("encoder trained by the critic loss, Polyak target encoder, actor reads z detached, last block computes the readout only; {bound}"),
+                extra,
+            }
         })
         .collect())
 }
@@ -414,7 +436,10 @@ pub fn measure_ensemble(steps: usize, repeats: usize, device: Device) -> Result<
     let pytorch: Vec<f64> = field(&py, "samples_per_s")?;
     let flops = ensemble_step_flops(e, o + a, &cfg.hidden, 2 * out, b);
     let per_step = |samples: &[f64]| median(samples) / b as f64;
-    let (notes, extra) = flop_rate(flops, per_step(&redm), per_step(&pytorch), &peak, &field::<Vec<f64>>(&py, "matmul_gflops")?, "step");
+    let (notes, mut extra) = flop_rate(flops, per_step(&redm), per_step(&pytorch), &peak, &field::<Vec<f64>>(&py, "matmul_gflops")?, "step");
+    let (bound, bound_extra) = gemm_bound(per_step(&pytorch), field(&py, "gemm_ms")?, "step");
+    extra.extend(bound_extra);
+    let notes = format!("{notes}; {bound}");
     Ok(Comparison {
         kernel: format!("ensemble NLL step, {e} members x {}x{} swish, obs {o} / act {a}, batch {b}, Adam", cfg.hidden.len(), cfg.hidden.first().copied().unwrap_or(0)),
         unit: "samples/s",

@@ -37,11 +37,18 @@ fn compared(row: &Value) {
     assert!(row["reference"].is_string(), "{row}");
 }
 
+/// The reference's matrix-product time per call and the speed-up bound it implies.
+fn gemm_bounded(row: &Value) {
+    let (gemm, total, bound) = (positive(row, "reference_gemm_ms"), positive(row, "reference_ms"), positive(row, "speedup_bound"));
+    assert!((bound - total / gemm).abs() < 1e-9 * bound, "{row}");
+}
+
 #[test]
 fn context_sac_compares_four_configurations() {
     let rows = bench_rows(&["context-sac", "--updates", "2", "--repeats", "1"], "context_sac");
     assert_eq!(rows.len(), 4);
     rows.iter().for_each(compared);
+    rows.iter().for_each(gemm_bounded);
     let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();
     assert!(kernels.iter().filter(|k| k.contains("GRU")).count() == 2 && kernels.iter().filter(|k| k.contains("halfcheetah")).count() == 2, "{kernels:?}");
 }
@@ -62,6 +69,7 @@ fn ensemble_compares_and_reports_the_flop_rate() {
     for key in ["flops_per_step", "redm_gflops", "reference_gflops", "redm_matmul_fraction", "reference_matmul_fraction"] {
         positive(&rows[0], key);
     }
+    gemm_bounded(&rows[0]);
 }
 
 #[test]

@@ -1,5 +1,6 @@
 """Shared by the `redm bench` references: threads as redm sets them (N intra-op, 1 inter-op), rates
-per repeat, and the machine's fp32 matmul rate measured the way redm measures it."""
+per repeat, the machine's fp32 matmul rate measured the way redm measures it, and the time a step
+spends in matrix products (the floor any implementation on the same kernels pays)."""
 
 import time
 
@@ -29,3 +30,18 @@ def matmul_gflops(repeats, iters=500, n=256):
     """GFLOP/s of n x n @ n x n products (2 n^3 FLOP each), once per repeat."""
     a, b = torch.randn(n, n), torch.randn(n, n)
     return rates(lambda _: a.mm(b), 2 * n**3 / 1e9, iters, repeats, warmup=20)
+
+
+GEMM_OPS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"}
+
+
+def gemm_ms(step, iters=50):
+    """Milliseconds per call of `step(i)` spent inside matrix-product kernels (torch.profiler self
+    CPU time of mm / addmm / bmm / baddbmm, forward and backward), over `iters` calls."""
+    from torch import profiler
+
+    step(0)  # the profiler's own start-up is not the step's
+    with profiler.profile(activities=[profiler.ProfilerActivity.CPU]) as prof:
+        for i in range(iters):
+            step(i)
+    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in GEMM_OPS) / iters / 1000.0

@@ -9,7 +9,8 @@ windows from episode starts with the same index arithmetic as `rl/buffer.rs`. Po
 auto-tuned alpha, the per-update statistics redm returns read back as Python floats.
 
 --spec: JSON list of {"obs", "act", "bound", "encoder": redm's EncoderConfig}, one entry per config.
-Prints one JSON line: {"updates_per_s": [[...one per repeat...] per config]}.
+Prints one JSON line: {"updates_per_s": [[...one per repeat...] per config], "gemm_ms": [ms of matrix
+products per update, per config]}.
 """
 
 import argparse
@@ -24,7 +25,7 @@ from torch.nn import functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from bench_util import rates, setup  # noqa: E402
+from bench_util import gemm_ms, rates, setup  # noqa: E402
 from redm_policy import Mlp, TanhGaussianActor, TransformerEncoder  # noqa: E402
 
 LOG_2PI = math.log(2 * math.pi)
@@ -168,11 +169,12 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     setup(args.threads)
-    out = []
+    out, gemm = [], []
     for c in json.loads(args.spec):
         update = make_update(c["obs"], c["act"], c["bound"], c["encoder"])
         out.append(rates(update, 1, args.updates, args.repeats, warmup=min(20, args.updates)))
-    print(json.dumps({"updates_per_s": out}))
+        gemm.append(gemm_ms(update, min(50, args.updates)))
+    print(json.dumps({"updates_per_s": out, "gemm_ms": gemm}))
 
 
 if __name__ == "__main__":

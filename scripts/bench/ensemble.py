@@ -7,8 +7,9 @@ between learnable bounds. Loss: Σ_e mean((μ - y)² e^{-logvar}) + Σ_e mean(lo
 + 0.01 Σ max_logvar - 0.01 Σ min_logvar + per-layer L2; Adam. Each step draws E x B rows of a
 50,000-transition dataset (index_select, as redm's fit) and reads the loss back as a float.
 
-Prints one JSON line: {"samples_per_s": [...], "matmul_gflops": [...]}; a sample is one row of the
-batch, seen by every member (as `redm experiment dynamics-fit` counts).
+Prints one JSON line: {"samples_per_s": [...], "matmul_gflops": [...], "gemm_ms": ms of matrix products
+per step}; a sample is one row of the batch, seen by every member (as `redm experiment dynamics-fit`
+counts).
 """
 
 import argparse
@@ -21,7 +22,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_util import matmul_gflops, rates, setup  # noqa: E402
+from bench_util import gemm_ms, matmul_gflops, rates, setup  # noqa: E402
 
 
 class Ensemble(nn.Module):
@@ -82,7 +83,9 @@ def main():
         opt.step()
         return loss.item()
 
-    print(json.dumps({"samples_per_s": rates(step, b, args.steps, args.repeats, warmup=min(10, args.steps)), "matmul_gflops": matmul_gflops(args.repeats)}))
+    out = {"samples_per_s": rates(step, b, args.steps, args.repeats, warmup=min(10, args.steps)), "matmul_gflops": matmul_gflops(args.repeats)}
+    out["gemm_ms"] = gemm_ms(step, min(50, args.steps))
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

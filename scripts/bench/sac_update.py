@@ -3,7 +3,8 @@
 Actor: 256x256 ReLU trunk, mean and log-std heads (log-std squashed into [-5, 2]); twin Q 256x256;
 Adam (q lr 1e-3, policy lr 3e-4, alpha lr 1e-3); policy delay 2; Polyak 0.005 on the targets.
 As CleanRL, the actor step also computes the critics' weight gradients (redm skips them).
-Prints one JSON line: {"updates_per_s": [...one per repeat...], "matmul_gflops": [...]}.
+Prints one JSON line: {"updates_per_s": [...one per repeat...], "matmul_gflops": [...], "gemm_ms": ms of
+matrix products per update}.
 """
 
 import argparse
@@ -16,7 +17,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_util import matmul_gflops, rates, setup  # noqa: E402
+from bench_util import gemm_ms, matmul_gflops, rates, setup  # noqa: E402
 
 
 class Actor(nn.Module):
@@ -97,7 +98,9 @@ def main():
                 for p, tp in zip(net.parameters(), tgt.parameters()):
                     tp.data.mul_(0.995).add_(0.005 * p.data)
 
-    print(json.dumps({"updates_per_s": rates(update, 1, args.updates, args.repeats, warmup=min(50, args.updates)), "matmul_gflops": matmul_gflops(args.repeats)}))
+    out = {"updates_per_s": rates(update, 1, args.updates, args.repeats, warmup=min(50, args.updates)), "matmul_gflops": matmul_gflops(args.repeats)}
+    out["gemm_ms"] = gemm_ms(update, min(50, args.updates))
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":
