@@ -335,7 +335,10 @@ pub fn measure_context_sac(updates: usize, repeats: usize, device: Device) -> Re
                 unit: "updates/s",
                 redm,
                 reference: Some(("eager PyTorch, same architecture and update".into(), py)),
-                notes: format!("encoder trained by the critic loss, Polyak target encoder, actor reads z detached, last block computes the readout only; {bound}"),
+                notes: format!(
+                    "encoder trained by the critic loss, Polyak target encoder, actor reads z detached{}; {bound}",
+                    if enc.kind == EncoderKind::Transformer { ", last block computes the readout only" } else { "" }
+                ),
                 extra,
             }
         })
