@@ -442,8 +442,9 @@ fn branch_return(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor
     ret
 }
 
-/// States per chunk of branch work: the branches of this many rows at a time keep the candidate's
-/// activations in cache (the planner's [N·H·B, 64] batch in one piece is memory-bound, ~1.7x slower).
+/// Branch rows per chunk of planner work (BRANCH_CHUNK_ROWS / k states with their k branches): the
+/// candidate's activations stay in cache (the planner's [N·H·B, 64] batch in one piece is
+/// memory-bound, ~1.7x slower).
 const BRANCH_CHUNK_ROWS: i64 = 8192;
 
 /// Returns of `k` branches from each row of `s` [R, o] ([`branch_return`] on the rows repeated `k`
