@@ -9,4 +9,6 @@ export REDM_REQ_HASH REDM_CACHE REDM_VENV
 # changes: naming the venv here relinks against the new torch whenever the venv changes.
 export LIBTORCH_USE_PYTORCH="$REDM_VENV"
 export PYO3_PYTHON="$REDM_VENV/bin/python"
+# rustup's default install dir, for shells that did not source ~/.profile (e.g. `env -i`).
+if ! command -v cargo >/dev/null 2>&1 && [ -x "$HOME/.cargo/bin/cargo" ]; then PATH="$HOME/.cargo/bin:$PATH"; fi
 export PATH="$REDM_VENV/bin:$PATH"

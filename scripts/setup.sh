@@ -30,5 +30,9 @@ ln -sfn "$REDM_VENV" "$root/.venv"
 
 if [ "${REDM_SKIP_BUILD:-0}" != 1 ]; then
   echo "[setup] cargo build --release" >&2
+  if ! command -v cargo >/dev/null 2>&1; then
+    echo "[setup] error: cargo not found on PATH or in ~/.cargo/bin; install Rust (https://rustup.rs) first" >&2
+    exit 1
+  fi
   cargo build --release --quiet
 fi

@@ -11,15 +11,20 @@ use std::io::Write;
 use std::path::Path;
 use tch::{nn, Tensor};
 
+/// Replaces `path` atomically: `write` fills the temp file `tmp`, which is fsynced and renamed
+/// over `path`, so a kill at any moment leaves the previous file (or none).
+pub fn replace_atomically(path: &Path, tmp: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    write(tmp)?;
+    std::fs::File::open(tmp).with_context(|| format!("opening {}", tmp.display()))?.sync_all()?;
+    std::fs::rename(tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+}
+
 /// Writes `bytes` to `path` atomically.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    replace_atomically(path, &path.with_extension("tmp"), |tmp| {
+        let mut f = std::fs::File::create(tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))
+    })
 }
 
 /// Saves `stores` (role, VarStore) and `extra` tensors into one safetensors file.
@@ -33,10 +38,9 @@ pub fn save(path: &Path, stores: &[(&str, &nn::VarStore)], extra: &[(&str, &Tens
     for (name, t) in extra {
         named.push((name.to_string(), t.detach().to_device(tch::Device::Cpu)));
     }
-    let tmp = path.with_extension("safetensors.tmp");
-    Tensor::write_safetensors(&named, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::File::open(&tmp)?.sync_all()?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    replace_atomically(path, &path.with_extension("safetensors.tmp"), |tmp| {
+        Tensor::write_safetensors(&named, tmp).with_context(|| format!("writing {}", tmp.display()))
+    })
 }
 
 /// Loads a file written by [`save`] into the same stores; every variable must be present with the

@@ -451,10 +451,9 @@ impl GaussianEnsemble {
     /// file, fsync, rename), so a kill leaves the previous file or none.
     pub fn save(&self, path: &Path) -> Result<()> {
         // tch picks the format by extension: the temp file must end in .safetensors too.
-        let tmp = path.with_extension("tmp.safetensors");
-        self.vs.save(&tmp).with_context(|| format!("saving dynamics model to {}", tmp.display()))?;
-        std::fs::File::open(&tmp)?.sync_all()?;
-        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+        crate::checkpoint::replace_atomically(path, &path.with_extension("tmp.safetensors"), |tmp| {
+            self.vs.save(tmp).with_context(|| format!("saving dynamics model to {}", tmp.display()))
+        })
     }
 
     /// Loads what `save` wrote into a model built with the same config.
