@@ -67,6 +67,9 @@ pub struct GaussianEnsemble {
     scaler_std: Tensor,
     /// Outputs are predicted in units of this scale (1 unless set, e.g. from the task's bounds).
     target_scale: Tensor,
+    /// Fixed linear part of the mean Δs in state units, Δs += K s, one [o, o] per member
+    /// (`set_kinematic_prior`); None: the network alone.
+    prior: Option<Tensor>,
     elite_mask: Tensor,
     pub obs_dim: i64,
     pub act_dim: i64,
@@ -127,6 +130,7 @@ impl GaussianEnsemble {
             scaler_mu,
             scaler_std,
             target_scale,
+            prior: None,
             elite_mask,
             obs_dim,
             act_dim,
@@ -169,6 +173,10 @@ impl GaussianEnsemble {
             scaler_mu: var("scaler_mu", per_member(&|m| m.scaler_mu.shallow_clone())),
             scaler_std: var("scaler_std", per_member(&|m| m.scaler_std.shallow_clone())),
             target_scale: var("target_scale", per_member(&|m| m.target_scale.shallow_clone())),
+            prior: models.iter().any(|m| m.prior.is_some()).then(|| {
+                let o = first.obs_dim;
+                var("kinematic_prior", cat(&|m| m.prior.as_ref().map_or_else(|| Tensor::zeros([m.members, o, o], (Kind::Float, m.vs.device())), |k| k.shallow_clone())))
+            }),
             elite_mask: var("elite_mask", Tensor::ones([members], (Kind::Float, first.vs.device()))),
             obs_dim: first.obs_dim,
             act_dim: first.act_dim,
@@ -229,6 +237,7 @@ impl GaussianEnsemble {
                 scaler_mu: var("scaler_mu", &full.scaler_mu),
                 scaler_std: var("scaler_std", &full.scaler_std),
                 target_scale: var("target_scale", &full.target_scale),
+                prior: full.prior.as_ref().map(|k| var("kinematic_prior", k)),
                 elite_mask: root.var_copy("elite_mask", &Tensor::ones([idx.len() as i64], (Kind::Float, self.vs.device()))),
                 obs_dim: self.obs_dim,
                 act_dim: self.act_dim,
@@ -258,6 +267,27 @@ impl GaussianEnsemble {
         });
     }
 
+    /// Adds the fixed kinematic part Δpos += dt · vel for each `(position, velocity, dt)` link
+    /// ([`crate::tasks::Task::kinematics`]) to every member's mean Δs, before the network's own
+    /// output: a fresh candidate integrates positions from velocities as any physical system does.
+    /// Not trainable, saved with the model.
+    pub fn set_kinematic_prior(&mut self, links: &[(usize, usize, f64)]) {
+        let o = self.obs_dim as usize;
+        let mut k = vec![0f32; o * o];
+        for &(pos, vel, dt) in links {
+            k[pos * o + vel] = dt as f32;
+        }
+        let k = Tensor::from_slice(&k).view([1, self.obs_dim, self.obs_dim]).expand([self.members, self.obs_dim, self.obs_dim], false);
+        if self.prior.is_none() {
+            self.prior = Some(self.vs.root().zeros_no_train("kinematic_prior", &[self.members, self.obs_dim, self.obs_dim]));
+        }
+        if let Some(var) = &mut self.prior {
+            tch::no_grad(|| {
+                let _ = var.copy_(&k);
+            });
+        }
+    }
+
     /// Scale of the Δs outputs.
     pub fn delta_scale(&self) -> Tensor {
         self.target_scale.narrow(-1, 0, self.obs_dim)
@@ -276,7 +306,13 @@ impl GaussianEnsemble {
             }
         }
         let out = h.size()[h.dim() - 1] / 2;
-        let mean = h.narrow(-1, 0, out);
+        let mut mean = h.narrow(-1, 0, out);
+        if let Some(k) = &self.prior {
+            // [B, o] or [E, B, o] @ [E, o, o]ᵀ -> [E, B, o], in output units.
+            let fixed = obs.matmul(&k.transpose(1, 2)) / self.delta_scale();
+            let o = self.obs_dim;
+            mean = if self.predict_reward { Tensor::cat(&[&(mean.narrow(-1, 0, o) + fixed), &mean.narrow(-1, o, 1)], -1) } else { mean + fixed };
+        }
         let logvar = h.narrow(-1, out, out);
         // Soft clamp (PETS / OfflineRL-Kit): differentiable bounds that are learned.
         let logvar = &self.max_logvar - (&self.max_logvar - logvar).softplus();
@@ -499,6 +535,49 @@ mod tests {
         let (m3, _) = st.forward(&s, &a);
         assert!(bool::try_from(m3.narrow(0, 0, 2).allclose(&m2, 1e-6, 1e-6, false)).unwrap());
         assert!(bool::try_from(m3.narrow(0, 2, 3).allclose(&mean, 1e-6, 1e-6, false)).unwrap());
+    }
+
+    /// The kinematic prior adds exactly dt · velocity to the position's mean Δs (in state units,
+    /// whatever the output unit), leaves the other outputs alone, and survives stacking,
+    /// selecting and save/load.
+    #[test]
+    fn kinematic_prior_integrates_positions_from_velocities() {
+        let cfg = small_cfg();
+        let mut m = GaussianEnsemble::new(3, 1, &cfg, Device::Cpu).unwrap();
+        m.set_target_scale(&Tensor::from_slice(&[0.5f32, 2.0, 4.0, 1.0]));
+        let (s, a) = (Tensor::randn([6, 3], (Kind::Float, Device::Cpu)), Tensor::randn([6, 1], (Kind::Float, Device::Cpu)));
+        let (plain, plain_lv) = m.forward(&s, &a);
+        let (d, d2) = (0.04, 0.5);
+        m.set_kinematic_prior(&[(0, 2, d), (1, 2, d2)]);
+        let (with, with_lv) = m.forward(&s, &a);
+        // Output units: Δs / scale, so the fixed part is dt · v / scale per position.
+        let v = s.select(-1, 2);
+        let want0 = plain.select(-1, 0) + &v * (d / 0.5);
+        let want1 = plain.select(-1, 1) + &v * (d2 / 2.0);
+        assert!(bool::try_from(with.select(-1, 0).allclose(&want0, 1e-5, 1e-5, false)).unwrap());
+        assert!(bool::try_from(with.select(-1, 1).allclose(&want1, 1e-5, 1e-5, false)).unwrap());
+        assert!(bool::try_from(with.narrow(-1, 2, 2).allclose(&plain.narrow(-1, 2, 2), 0.0, 0.0, false)).unwrap());
+        assert!(bool::try_from(with_lv.allclose(&plain_lv, 0.0, 0.0, false)).unwrap());
+        // Deterministic s' in state units: Δx = dt · v on top of the network's Δx.
+        let (next, _) = m.sample(&s, &a, true);
+        let net_dx = plain.select(-1, 0) * 0.5;
+        assert!(bool::try_from((next.select(-1, 0) - s.select(-1, 0)).allclose(&(net_dx + &v * d), 1e-5, 1e-5, false)).unwrap());
+        // Stacked with a plain model, each keeps its own prior; a selection keeps it too.
+        let other = GaussianEnsemble::new(3, 1, &cfg, Device::Cpu).unwrap();
+        let st = GaussianEnsemble::stack(&[&m, &other]).unwrap();
+        let (sm, _) = st.forward(&s, &a);
+        assert!(bool::try_from(sm.narrow(0, 0, 3).allclose(&with, 1e-5, 1e-5, false)).unwrap());
+        assert!(bool::try_from(sm.narrow(0, 3, 3).allclose(&other.forward(&s, &a).0, 1e-5, 1e-5, false)).unwrap());
+        let sel = m.select(&[1]).unwrap();
+        assert!(bool::try_from(sel.forward(&s, &a).0.allclose(&with.narrow(0, 1, 1), 1e-5, 1e-5, false)).unwrap());
+        // Saved with the model: a copy with a prior slot loads it back.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("k.safetensors");
+        m.save(&p).unwrap();
+        let mut back = GaussianEnsemble::new(3, 1, &cfg, Device::Cpu).unwrap();
+        back.set_kinematic_prior(&[]);
+        back.load(&p).unwrap();
+        assert!(bool::try_from(back.forward(&s, &a).0.allclose(&with, 0.0, 0.0, false)).unwrap());
     }
 
     fn small_cfg() -> DynamicsConfig {

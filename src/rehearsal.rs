@@ -151,6 +151,11 @@ pub struct RedmConfig {
     /// OfflineRL-Kit initialisation, whose Δs moves by only a few percent of a unit per unit of
     /// input; M^random draws from the same prior.
     pub model_gain: Vec<f64>,
+    /// Beyond the paper: fresh candidates integrate positions from velocities (Δpos = dt · vel,
+    /// [`Task::kinematics`]) before their network's own Δs, a fixed part that generation does not
+    /// change. Without it no generic candidate has the pendulum's Δθ = dt·θ̇, so a velocity kick
+    /// costs nothing in rehearsal and kills in reality. Off: the paper's generic models.
+    pub kinematic_prior: bool,
     /// What a candidate's inputs are standardised by: `bounds` (midpoint and half-range of the
     /// state bounds) or `rehearsal` (mean and std of the rehearsal initial states, the scale
     /// states take in rollouts; much smaller than loose velocity bounds).
@@ -204,6 +209,7 @@ impl Default for RedmConfig {
             delta_scale: 0.1,
             model_max_std: 1.28,
             model_gain: vec![1.0],
+            kinematic_prior: false,
             model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
             generation_rollouts: 64,
@@ -240,6 +246,9 @@ impl RedmConfig {
             [lo, hi] if lo > 0.0 && hi >= lo => {}
             _ => bail!("key `redm.model_gain`: expected [gain] or [lo, hi] with 0 < lo <= hi, got {:?}", self.model_gain),
         }
+        if self.kinematic_prior && task.kinematics().is_empty() {
+            bail!("key `redm.kinematic_prior`: {task} observes no position/velocity pair (its angles are cos/sin), so there is no kinematic prior to add; set it to false");
+        }
         Ok(())
     }
 }
@@ -273,6 +282,9 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
     let scale: Vec<f32> = half.iter().map(|h| h * cfg.delta_scale as f32).collect();
     m.set_target_scale(&Tensor::from_slice(&scale).to_device(device));
     m.set_max_std(cfg.model_max_std);
+    if cfg.kinematic_prior {
+        m.set_kinematic_prior(&task.kinematics());
+    }
     Ok(m)
 }
 

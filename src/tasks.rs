@@ -188,6 +188,26 @@ impl Task {
         }
     }
 
+    /// Kinematic links of the observation: (position index, velocity index, dt) with
+    /// position' ≈ position + dt · velocity per env step. This is knowledge of what the observed
+    /// coordinates *are* (a position and its time derivative, the env's step length), not of the
+    /// dynamics the paper's parameters change (gravity, hill shape); `redm.kinematic_prior` adds
+    /// it to fresh candidates, which a generic MLP otherwise lacks (session-3 diagnosis in
+    /// results/redm_sanity.md). Acrobot observes angles as cos/sin, so it has no linear link.
+    pub fn kinematics(self) -> Vec<(usize, usize, f64)> {
+        // MuJoCo v5 obs = [qpos[skip..], qvel]: qpos[j] pairs with qvel[j]; dt = frame_skip x timestep.
+        let mujoco = |skip: usize, npos: usize, dt: f64| (0..npos).map(|i| (i, npos + i + skip, dt)).collect();
+        match self {
+            Task::InvertedPendulum => mujoco(0, 2, 0.04),
+            // x += v with v already updated: Δx ≈ v (plus the learned part).
+            Task::MountainCar => vec![(0, 1, 1.0)],
+            Task::Acrobot => vec![],
+            Task::HalfCheetah => mujoco(1, 8, 0.05),
+            Task::Hopper => mujoco(1, 5, 0.008),
+            Task::Walker2d => mujoco(1, 8, 0.008),
+        }
+    }
+
     /// Where the reward needs a quantity that is not in the observation (MuJoCo locomotion), the
     /// proxy used for it. `None`: [`Task::reward`] is exact.
     pub fn forward_proxy(self) -> Option<ForwardProxy> {
