@@ -219,10 +219,14 @@ impl Config {
 
     /// FNV-1a hash of the resolved TOML, recorded with checkpoints to tell configs apart.
     pub fn hash(&self) -> String {
-        let text = self.to_toml().unwrap_or_default();
-        let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
-        format!("{h:016x}")
+        fnv1a(&self.to_toml().unwrap_or_default())
     }
+}
+
+/// FNV-1a hash of `text` as 16 hex digits (stable across runs and platforms).
+pub fn fnv1a(text: &str) -> String {
+    let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    format!("{h:016x}")
 }
 
 /// Applies one `a.b.c=value` override to `table`; returns the dotted key.

@@ -301,6 +301,32 @@ fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episod
     evaluate(&mut env, &mut ContextActor::new(sac, task, device), episodes, seed)
 }
 
+/// The online-SAC expert's final return for `spec`, trained in `exp` or read from the cache
+/// `<runs_dir>/<task>/expert-cache/` where an identical expert (same SAC config, env parameter,
+/// steps, evaluation episodes, seed and redm version) was trained before: experts do not depend on
+/// anything ReDM does, and five of them cost ~25 min per zero-data table on 2 cores.
+fn expert_return(spec: &OnlineSpec, config: &Config, exp: &RunDir) -> Result<f64> {
+    let param = spec.param.unwrap_or(spec.task.param().default);
+    let key = json!({"sac": config.sac, "task": spec.task.name(), "param": param, "steps": spec.total_steps, "episodes": spec.eval_episodes, "seed": spec.seed, "redm": env!("CARGO_PKG_VERSION")});
+    let dir = config.run.runs_dir.join(spec.task.name()).join("expert-cache");
+    let file = dir.join(format!("{param}_s{}_{}.json", spec.seed, crate::config::fnv1a(&key.to_string())));
+    if let Ok(text) = std::fs::read_to_string(&file) {
+        let cached: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not an expert-cache entry (delete it to retrain)", file.display()))?;
+        if cached["key"] == key {
+            if let Some(r) = cached["final_eval_mean"].as_f64() {
+                eprintln!("expert {} {param}: {r:.1} from {}", spec.task, file.display());
+                return Ok(r);
+            }
+        }
+    }
+    let edir = exp.child(&format!("{}/expert_{param}", spec.task.name()))?;
+    let report = sac::train_online(spec, &config.sac, &edir)?.1;
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let entry = json!({"key": key, "final_eval_mean": report.final_eval_mean, "trained_in": edir.path});
+    crate::checkpoint::write_atomic(&file, serde_json::to_string_pretty(&entry)?.as_bytes())?;
+    Ok(report.final_eval_mean)
+}
+
 fn eval_random(task: Task, param: f64, episodes: usize, seed: u64) -> Result<EvalResult> {
     let mut env = GymEnv::for_task(task, Some(param))?;
     let mut policy = Policy::Random { act_dim: task.act_dim(), bound: task.action_bound(), rng: rand::rngs::StdRng::seed_from_u64(seed) };
@@ -378,9 +404,8 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
             if args.quick {
                 ecfg.sac.learning_starts = 500;
             }
-            let edir = exp.child(&format!("{}/expert_{param}", task.name()))?;
             let spec = OnlineSpec { task, param: Some(param), total_steps: expert_steps, eval_every: expert_steps, eval_episodes: episodes, threshold: None, seed: args.seeds[0], device };
-            let expert = sac::train_online(&spec, &ecfg.sac, &edir)?.1.final_eval_mean;
+            let expert = expert_return(&spec, &ecfg, &exp)?;
             let (rm, rs) = mean_std(&redm[i]);
             let (qm, qs) = mean_std(&randoms);
             let rel = (rm - qm) / (expert - qm);

@@ -229,6 +229,16 @@ fn quick_zero_data_experiment_writes_table_and_figures() {
     for f in ["summary.md", "plots/figure1_relative_performance.png", "plots/figure2_min_model_error.png", "plots/figure11_learning_curves.png"] {
         assert!(exp.join(f).exists(), "{f} missing");
     }
+    // The five experts are cached: a second table reads them back instead of training them.
+    let cache = d.path().join("runs/inverted-pendulum/expert-cache");
+    assert_eq!(std::fs::read_dir(&cache).unwrap().count(), 5);
+    let o = redm(&["experiment", "zero-data", "--task", "inverted-pendulum", "--quick", "--quiet", "--set", "redm.e_total=1"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(text(&o).matches("expert-cache").count(), 5, "{}", text(&o));
+    let second = std::fs::read_dir(d.path().join("runs/inverted-pendulum/experiment-zero-data")).unwrap().map(|e| e.unwrap().path()).find(|p| p != exp).unwrap();
+    assert!(!second.join("inverted-pendulum/expert_1").exists());
+    let expert_col = |csv: &str| -> Vec<String> { csv.lines().skip(1).map(|l| l.split(',').nth(6).unwrap().to_string()).collect() };
+    assert_eq!(expert_col(&csv), expert_col(&std::fs::read_to_string(second.join("zero_data.csv")).unwrap()));
 }
 
 /// `final_policy = best-in-candidates` ends the run with the snapshot that scores best on the final
