@@ -219,8 +219,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     // The stacked rollout ensemble, rebuilt only when a candidate joins (stacking copies weights).
     let mut set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
 
-    let encoder = (cfg.algo != OfflineAlgo::Mopo).then_some(&config.encoder);
-    let mut sac = Sac::new(o, a, task.action_bound(), &config.sac, encoder, device)?;
+    let mut sac = rehearsal::new_policy(config, device)?;
     if resume {
         sac.load(&ck.join("policy.safetensors"))?;
     }

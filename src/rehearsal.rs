@@ -909,9 +909,12 @@ pub struct Trained {
 }
 
 /// Builds the meta-policy (context SAC) of a ReDM run.
+/// The context-conditioned SAC of Algorithm 3, or plain SAC for an offline MOPO run (the one
+/// learner here without context), so that every command rebuilds a run's policy the same way.
 pub fn new_policy(config: &Config, device: Device) -> Result<Sac> {
     let task = config.run.task;
-    Sac::new(task.obs_dim() as i64, task.act_dim() as i64, task.action_bound(), &config.sac, Some(&config.encoder), device)
+    let plain = !config.offline.dataset.is_empty() && config.offline.algo == crate::offline::OfflineAlgo::Mopo;
+    Sac::new(task.obs_dim() as i64, task.act_dim() as i64, task.action_bound(), &config.sac, (!plain).then_some(&config.encoder), device)
 }
 
 /// Algorithm 4. `resume`: continue the run in that directory from its last checkpoint.

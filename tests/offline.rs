@@ -42,6 +42,9 @@ fn each_offline_algorithm_trains_on_collected_data() {
         assert_eq!(models, if algo == "redm-o" { 3 } else { 1 }, "{algo}");
         assert_eq!(run.join("generation.csv").exists(), algo == "redm-o");
         assert_eq!(run.join("planner").exists(), algo == "redm-o");
+        // `redm eval` rebuilds the run's own learner (plain SAC for MOPO) from its directory.
+        let o = redm(&["eval", "--policy", run.to_str().unwrap(), "--task", "inverted-pendulum", "--episodes", "1", "--quiet"], d.path());
+        assert!(o.status.success(), "{algo}: {}", text(&o));
     }
     // Data of another task is refused with the file and the dimensions named.
     let mut args = vec!["train", "--task", "mountain-car", "--dataset", "ip.hdf5"];
