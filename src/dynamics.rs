@@ -278,14 +278,11 @@ impl GaussianEnsemble {
             k[pos * o + vel] = dt as f32;
         }
         let k = Tensor::from_slice(&k).view([1, self.obs_dim, self.obs_dim]).expand([self.members, self.obs_dim, self.obs_dim], false);
-        if self.prior.is_none() {
-            self.prior = Some(self.vs.root().zeros_no_train("kinematic_prior", &[self.members, self.obs_dim, self.obs_dim]));
-        }
-        if let Some(var) = &mut self.prior {
-            tch::no_grad(|| {
-                let _ = var.copy_(&k);
-            });
-        }
+        let root = self.vs.root();
+        let var = self.prior.get_or_insert_with(|| root.zeros_no_train("kinematic_prior", &[self.members, self.obs_dim, self.obs_dim]));
+        tch::no_grad(|| {
+            let _ = var.copy_(&k);
+        });
     }
 
     /// Scale of the Δs outputs.

@@ -322,8 +322,7 @@ fn expert_return(spec: &OnlineSpec, config: &Config, exp: &RunDir) -> Result<f64
     let edir = exp.child(&format!("{}/expert_{param}", spec.task.name()))?;
     let report = sac::train_online(spec, &config.sac, &edir)?.1;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let entry = json!({"key": key, "final_eval_mean": report.final_eval_mean, "trained_in": edir.path});
-    crate::checkpoint::write_atomic(&file, serde_json::to_string_pretty(&entry)?.as_bytes())?;
+    write_json(&file, &json!({"key": key, "final_eval_mean": report.final_eval_mean, "trained_in": edir.path}))?;
     Ok(report.final_eval_mean)
 }
 

@@ -131,9 +131,10 @@ impl RunDir {
     }
 }
 
+/// Writes `value` as pretty JSON, atomically (a kill leaves the previous file or none).
 pub fn write_json(path: &Path, value: &Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;
-    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    crate::checkpoint::write_atomic(path, (text + "\n").as_bytes())
 }
 
 /// Appends metric records, flushing each one so the files are readable while the run is alive:
