@@ -645,9 +645,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
                         ov.push(Override::flag("seed", "run.seed", seed as i64));
                         ov.push(Override::flag("dataset", "offline.dataset", path.to_string_lossy().as_ref()));
                         ov.push(Override::flag("param", "run.param", 1.0));
-                        if algo != "td3bc" {
-                            ov.push(Override::flag("algo", "offline.algo", algo));
-                        }
+                        ov.push(Override::flag("algo", "offline.algo", algo));
                         let cfg = Config::shipped(task, &ov)?;
                         run::seed_everything(seed);
                         let dir = exp.child(&format!("{label}/{algo}/seed_{seed}"))?;
@@ -657,10 +655,9 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
                             let mut env = GymEnv::for_task(task, Some(param))?;
                             Ok(evaluate(&mut env, actor, episodes, seed + 20_000)?.mean)
                         };
-                        let rets: Vec<f64> = if algo == "td3bc" {
-                            let data = crate::offline::load_dataset(&cfg.offline, task)?.tensors(device);
-                            let steps = (cfg.offline.epochs * cfg.offline.sac_updates_per_epoch) as i64;
-                            let (td3, _) = crate::rl::td3bc::train_offline(&data, task.action_bound(), &cfg.td3bc, steps, None, &dir)?;
+                        let rets: Vec<f64> = if cfg.offline.algo == crate::offline::OfflineAlgo::Td3bc {
+                            let (td3, _) = crate::offline::train_td3bc(&cfg, &dir, device)?;
+                            curves.push(stream_series(&dir.path, "eval", "eval_return_mean")?);
                             eval_params.iter().map(|&p| eval_at(&mut crate::rl::td3bc::Td3BcActor(&td3), p)).collect::<Result<_>>()?
                         } else {
                             let res = crate::offline::train(&cfg, dir, false, device)?;

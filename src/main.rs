@@ -7,6 +7,7 @@ use redm::config::{Config, Override};
 use redm::eval::{evaluate, Policy};
 use redm::gym::GymEnv;
 use redm::run::{self, write_json, RunDir};
+use redm::offline::OfflineAlgo;
 use redm::tasks::Task;
 use std::path::PathBuf;
 
@@ -64,7 +65,7 @@ enum Command {
         /// Offline data (D4RL HDF5 file or Minari dataset): trains ReDM-o or a baseline (offline.dataset).
         #[arg(long, value_name = "FILE")]
         dataset: Option<String>,
-        /// With --dataset: redm-o, maple or mopo (offline.algo).
+        /// With --dataset: redm-o, maple, mopo or td3bc (offline.algo).
         #[arg(long)]
         algo: Option<String>,
     },
@@ -327,11 +328,18 @@ fn real_main(cli: Cli) -> Result<()> {
             // `random`, an exported `policy.pt`, or a run directory with a checkpoint.
             let spec = config.eval.policy.clone();
             let path = PathBuf::from(&spec);
-            let sac_holder;
+            let (sac_holder, td3bc_holder);
             let mut policy: Box<dyn redm::eval::Actor> = if spec == "random" {
                 Box::new(Policy::Random { act_dim: task.act_dim(), bound: task.action_bound(), rng: rand::SeedableRng::seed_from_u64(rand::Rng::random(&mut rng)) })
             } else if path.extension().is_some_and(|e| e == "pt") {
                 Box::new(redm::eval::ContextActor::from_torchscript(&path, task, device)?)
+            } else if path.join("checkpoints").join("td3bc.safetensors").exists() {
+                let cfg = Config::load(Some(&path.join("config.toml")), &[])?;
+                if cfg.run.task != task {
+                    bail!("{}: the run trained {}, not {task}", path.display(), cfg.run.task);
+                }
+                td3bc_holder = redm::offline::load_td3bc(&cfg, &path, device)?;
+                Box::new(redm::rl::td3bc::Td3BcActor(&td3bc_holder))
             } else if path.join("checkpoints").join("policy.safetensors").exists() {
                 let cfg = Config::load(Some(&path.join("config.toml")), &[])?;
                 if cfg.run.task != task {
@@ -396,6 +404,17 @@ fn real_main(cli: Cli) -> Result<()> {
             let dir = RunDir::create(&config, &format!("bench-{}", name.replace('_', "-")))?;
             redm::bench::report(&dir, name, &rows)
         }
+        Command::Train { resume, .. } if !config.offline.dataset.is_empty() && config.offline.algo == OfflineAlgo::Td3bc => {
+            if resume.is_some() {
+                bail!("--resume: a TD3+BC run has no per-epoch checkpoint to resume from; train it again");
+            }
+            run::seed_everything(config.run.seed);
+            let dir = RunDir::create(&config, "td3bc")?;
+            let (_, report) = redm::offline::train_td3bc(&config, &dir, device)?;
+            write_json(&dir.path.join("report.json"), &serde_json::to_value(&report)?)?;
+            println!("td3bc on {}: final real return {:.1} after {:.0} s; run directory {} (no TorchScript export for TD3+BC: `redm eval --policy` the directory)", config.offline.dataset, report.final_eval_mean, report.wall_s, dir.path.display());
+            Ok(())
+        }
         Command::Train { resume, .. } if !config.offline.dataset.is_empty() => {
             run::seed_everything(config.run.seed);
             let (dir, resuming) = match resume {
@@ -425,6 +444,9 @@ fn real_main(cli: Cli) -> Result<()> {
         Command::Export { run_dir } => {
             // The run's own config decides the architecture; its checkpoint the weights.
             let cfg = Config::load(Some(&run_dir.join("config.toml")), &ov)?;
+            if run_dir.join("checkpoints").join("td3bc.safetensors").exists() {
+                bail!("{}: a TD3+BC run; only SAC policies (ReDM, ReDM-o, MAPLE, MOPO) have a TorchScript export", run_dir.display());
+            }
             let mut sac = redm::rehearsal::new_policy(&cfg, device)?;
             sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
             let out = run_dir.join("export");

@@ -42,6 +42,8 @@ pub enum OfflineAlgo {
     Maple,
     /// MOPO (Yu et al. 2020): supervised ensemble + penalty + plain SAC.
     Mopo,
+    /// TD3+BC (Fujimoto & Gu 2021): the model-free baseline, [`train_td3bc`].
+    Td3bc,
 }
 
 impl OfflineAlgo {
@@ -50,6 +52,7 @@ impl OfflineAlgo {
             OfflineAlgo::RedmO => "redm-o",
             OfflineAlgo::Maple => "maple",
             OfflineAlgo::Mopo => "mopo",
+            OfflineAlgo::Td3bc => "td3bc",
         }
     }
 }
@@ -173,6 +176,27 @@ fn generation_epochs(cfg: &OfflineConfig, epochs: usize) -> usize {
     (epochs - 1) / cfg.generation_interval.max(1) + 1
 }
 
+/// TD3+BC on `config.offline.dataset` with the model-based runs' update budget (`epochs` ×
+/// `sac_updates_per_epoch`), evaluated in the real env every `eval_every` epochs as they are;
+/// the checkpoint is `checkpoints/td3bc.safetensors`.
+pub fn train_td3bc(config: &Config, run: &RunDir, device: Device) -> Result<(Td3Bc, crate::rl::td3bc::OfflineReport)> {
+    let task = config.run.task;
+    let cfg = &config.offline;
+    let t = load_dataset(cfg, task)?.tensors(device);
+    let mut env = GymEnv::for_task(task, config.run.param)?;
+    let per_epoch = cfg.sac_updates_per_epoch.max(1) as i64;
+    let eval = crate::rl::td3bc::OfflineEval { env: &mut env, episodes: config.eval.episodes, every: cfg.eval_every.max(1) as i64 * per_epoch, seed: config.run.seed + 10_000 };
+    crate::rl::td3bc::train_offline(&t, task.action_bound(), &config.td3bc, cfg.epochs as i64 * per_epoch, Some(eval), run)
+}
+
+/// The TD3+BC policy of a run directory written by [`train_td3bc`] (`config` is the run's).
+pub fn load_td3bc(config: &Config, run_dir: &Path, device: Device) -> Result<Td3Bc> {
+    let task = config.run.task;
+    let mut agent = Td3Bc::new(task.obs_dim() as i64, task.act_dim() as i64, task.action_bound(), &config.td3bc, device)?;
+    agent.load(&run_dir.join("checkpoints").join("td3bc.safetensors"))?;
+    Ok(agent)
+}
+
 /// ReDM-o, MAPLE or MOPO (by `config.offline.algo`) on `config.offline.dataset`. `resume`:
 /// continue the run in `run` from its last checkpoint (every epoch is one). A resumed run keeps
 /// its fitted ensemble, candidates, planner and policy; its synthetic-rollout buffer, which the
@@ -180,6 +204,9 @@ fn generation_epochs(cfg: &OfflineConfig, epochs: usize) -> usize {
 pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Result<OfflineResult> {
     let task = config.run.task;
     let cfg = &config.offline;
+    if cfg.algo == OfflineAlgo::Td3bc {
+        bail!("key `offline.algo` = td3bc is model-free: it trains with offline::train_td3bc");
+    }
     let data = load_dataset(cfg, task)?;
     let t = data.tensors(device);
     let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);

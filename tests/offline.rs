@@ -46,6 +46,25 @@ fn each_offline_algorithm_trains_on_collected_data() {
         let o = redm(&["eval", "--policy", run.to_str().unwrap(), "--task", "inverted-pendulum", "--episodes", "1", "--quiet"], d.path());
         assert!(o.status.success(), "{algo}: {}", text(&o));
     }
+    // TD3+BC through the same entry: evaluated every epoch, and `redm eval` of its directory
+    // replays the last evaluation exactly (same episodes: seed + 10000).
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--dataset", "ip.hdf5", "--algo", "td3bc"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(o.status.success(), "td3bc: {}", text(&o));
+    let run = std::fs::read_dir(d.path().join("runs/inverted-pendulum/td3bc")).unwrap().next().unwrap().unwrap().path();
+    assert!(run.join("checkpoints/td3bc.safetensors").exists());
+    let evals = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    assert_eq!(evals.lines().count(), 3, "{evals}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["updates"], 10);
+    let out = d.path().join("td3bc_eval.json");
+    let o = redm(&["eval", "--policy", run.to_str().unwrap(), "--task", "inverted-pendulum", "--episodes", "1", "--seed", "10000", "--out", out.to_str().unwrap(), "--quiet"], d.path());
+    assert!(o.status.success(), "td3bc eval: {}", text(&o));
+    let replay: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(replay["result"]["mean"], report["final_eval_mean"], "{replay} vs {report}");
+    let o = redm(&["export", run.to_str().unwrap()], d.path());
+    assert!(!o.status.success() && text(&o).contains("TD3+BC"), "{}", text(&o));
     // Data of another task is refused with the file and the dimensions named.
     let mut args = vec!["train", "--task", "mountain-car", "--dataset", "ip.hdf5"];
     args.extend(TINY);
