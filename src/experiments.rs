@@ -29,6 +29,29 @@ pub struct ExperimentArgs {
     pub task_given: bool,
     /// finetune: the rehearsed run to start from (None: train one per seed).
     pub from: Option<std::path::PathBuf>,
+    /// `--config FILE`: the experiment runs that file's task with it instead of the shipped
+    /// `configs/<task>.toml`.
+    pub config_file: Option<std::path::PathBuf>,
+}
+
+impl ExperimentArgs {
+    /// Where the configs come from, for the summaries.
+    fn config_source(&self, shipped: &str) -> String {
+        self.config_file.as_ref().map_or_else(|| shipped.to_string(), |f| format!("`{}`", f.display()))
+    }
+
+    /// The config an experiment trains `task` with: `--config FILE` when given, else the task's
+    /// shipped config; `overrides` on top (the task always set to `task`).
+    fn task_base(&self, task: Task, overrides: &[Override]) -> Result<Config> {
+        match &self.config_file {
+            Some(file) => {
+                let mut ov = overrides.to_vec();
+                ov.push(Override::flag("task", "run.task", task.name()));
+                Config::load(Some(file), &ov)
+            }
+            None => Config::shipped(task, overrides),
+        }
+    }
 }
 
 pub const NAMES: &[&str] = &["sac-online", "ppo-online", "dynamics-fit", "zero-data", "ablation", "limited-data", "mismatch", "finetune"];
@@ -288,12 +311,13 @@ fn write_summary(dir: &Path, md: &str) -> Result<()> {
     Ok(())
 }
 
-/// The shipped config of `task` with the command line's overrides (and the quick ones).
-fn task_config(task: Task, overrides: &[Override], quick: bool, seed: u64) -> Result<Config> {
-    let mut ov: Vec<Override> = if quick { quick_overrides() } else { vec![] };
+/// The config of `task` for one seed ([`ExperimentArgs::task_base`]) with the command line's
+/// overrides (and the quick ones).
+fn task_config(task: Task, overrides: &[Override], args: &ExperimentArgs, seed: u64) -> Result<Config> {
+    let mut ov: Vec<Override> = if args.quick { quick_overrides() } else { vec![] };
     ov.extend(overrides.iter().filter(|o| !o.assignment.starts_with("run.task=")).cloned());
     ov.push(Override::flag("seed", "run.seed", seed as i64));
-    Config::shipped(task, &ov)
+    args.task_base(task, &ov)
 }
 
 fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episodes: usize, seed: u64, device: Device) -> Result<EvalResult> {
@@ -375,7 +399,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         let mut redm: Vec<Vec<f64>> = vec![vec![]; p.paper_values.len()];
         let (mut err, mut err_rand, mut curves) = (vec![], vec![], vec![]);
         for &seed in &args.seeds {
-            let cfg = task_config(task, overrides, args.quick, seed)?;
+            let cfg = task_config(task, overrides, args, seed)?;
             run::seed_everything(seed);
             let dir = exp.child(&format!("{}/seed_{seed}", task.name()))?;
             std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
@@ -418,9 +442,10 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     }
     let wall = start.elapsed().as_secs_f64();
     md = format!(
-        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with its shipped config (`configs/<task>.toml`{}), never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nPeak RSS is the experiment process's high-water mark after each run (Linux VmHWM).\n\n{runs_md}",
+        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nPeak RSS is the experiment process's high-water mark after each run (Linux VmHWM).\n\n{runs_md}",
         args.seeds,
-        if args.quick { ", quick settings" } else { "" },
+        args.config_source("`configs/<task>.toml`"),
+        if args.quick { " (quick settings)" } else { "" },
         if args.quick { 1 } else { config.eval.episodes },
         args.seeds[0]
     );
@@ -456,7 +481,7 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
                 // Figure 6 looks at the first 10 candidates.
                 ov.insert(0, Override::set("redm.e_total=10"));
             }
-            let cfg = task_config(task, &ov, args.quick, seed)?;
+            let cfg = task_config(task, &ov, args, seed)?;
             run::seed_everything(seed);
             let dir = exp.child(&format!("{name}/seed_{seed}"))?;
             let trained = rehearsal::train(&cfg, dir, false, device)?;
@@ -526,7 +551,7 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
         let (rehearsed_cfg, ckpt) = match &args.from {
             Some(dir) => (Config::load(Some(&dir.join("config.toml")), &[])?, dir.join("checkpoints/policy.safetensors")),
             None => {
-                let cfg = task_config(task, overrides, args.quick, seed)?;
+                let cfg = task_config(task, overrides, args, seed)?;
                 run::seed_everything(seed);
                 let dir = exp.child(&format!("rehearsal/seed_{seed}"))?;
                 std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
@@ -625,7 +650,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
         base.extend(overrides.iter().filter(|o| !o.assignment.starts_with("run.task=")).cloned());
         for &kind in &kinds {
             // One dataset per task and kind (gravity 1.0, seed of the first run), cut to each size.
-            let mut dcfg = Config::shipped(task, &base)?;
+            let mut dcfg = args.task_base(task, &base)?;
             dcfg.run.seed = args.seeds[0];
             dcfg.run.param = Some(1.0);
             dcfg.run.runs_dir = exp.path.join("data");
@@ -646,7 +671,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
                         ov.push(Override::flag("dataset", "offline.dataset", path.to_string_lossy().as_ref()));
                         ov.push(Override::flag("param", "run.param", 1.0));
                         ov.push(Override::flag("algo", "offline.algo", algo));
-                        let cfg = Config::shipped(task, &ov)?;
+                        let cfg = args.task_base(task, &ov)?;
                         run::seed_everything(seed);
                         let dir = exp.child(&format!("{label}/{algo}/seed_{seed}"))?;
                         std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
@@ -671,7 +696,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
                         eprintln!("{name} {label} {algo} seed {seed}: returns {rets:?} ({:.0} s so far)", start.elapsed().as_secs_f64());
                     }
                     if !curves.is_empty() {
-                        let every = Config::shipped(task, &base)?.offline.eval_every.max(1);
+                        let every = args.task_base(task, &base)?.offline.eval_every.max(1);
                         let y = mean_over(&curves);
                         figures.entry(label.clone()).or_insert_with(Vec::new).push(json!({"label": algo, "x": (1..=y.len()).map(|i| i * every).collect::<Vec<_>>(), "y": y}));
                     }
@@ -696,12 +721,13 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
         }
     }
     let md = format!(
-        "# {} (paper Section 4.3)\n\nD4RL-normalised scores (mean ± std over seeds {:?}) of policies trained on redm-collected data from gravity 1.0 (`redm collect`, {} transitions per dataset{}), evaluated with {} deterministic episodes. Configs: `configs/<task>.toml` (Table 3){}. Wall time {:.0} s.\n\n{md}",
+        "# {} (paper Section 4.3)\n\nD4RL-normalised scores (mean ± std over seeds {:?}) of policies trained on redm-collected data from gravity 1.0 (`redm collect`, {} transitions per dataset{}), evaluated with {} deterministic episodes. Configs: {}{}. Wall time {:.0} s.\n\n{md}",
         if limited { "Limited data: Table 1 / Table 4" } else { "Mismatched dynamics: Table 5" },
         args.seeds,
-        Config::shipped(tasks[0], &quick_ov)?.collect.size,
+        args.task_base(tasks[0], &quick_ov)?.collect.size,
         if limited { ", cut to the sizes in the first column" } else { "" },
-        Config::shipped(tasks[0], &quick_ov)?.eval.episodes,
+        args.task_base(tasks[0], &quick_ov)?.eval.episodes,
+        args.config_source("`configs/<task>.toml` (Table 3)"),
         if args.quick { ", quick settings" } else { "" },
         start.elapsed().as_secs_f64()
     );

@@ -511,7 +511,8 @@ fn real_main(cli: Cli) -> Result<()> {
                 .split(',')
                 .map(|s| s.trim().parse::<u64>().map_err(|e| anyhow::anyhow!("--seeds {seeds}: `{s}` is not a seed: {e}")))
                 .collect::<Result<Vec<_>>>()?;
-            let args = redm::experiments::ExperimentArgs { seeds, steps, eval_every, quick, task_given, from };
+            // With --config the experiment runs that file's task (or --task's) with it.
+            let args = redm::experiments::ExperimentArgs { seeds, steps, eval_every, quick, task_given: task_given || config_file.is_some(), from, config_file: config_file.clone() };
             redm::experiments::run(&name, &config, &ov, &args, device)
         }
     }

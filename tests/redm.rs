@@ -232,11 +232,19 @@ fn quick_zero_data_experiment_writes_table_and_figures() {
     // The five experts are cached: a second table reads them back instead of training them.
     let cache = d.path().join("runs/inverted-pendulum/expert-cache");
     assert_eq!(std::fs::read_dir(&cache).unwrap().count(), 5);
-    let o = redm(&["experiment", "zero-data", "--task", "inverted-pendulum", "--quick", "--quiet", "--set", "redm.e_total=1"], d.path());
+    // ... also when the second one trains with a config file of the user's (`--config`).
+    let shipped = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/inverted_pendulum.toml")).unwrap();
+    let mine = shipped.replace("lambda = 0.2\n", "lambda = 0.125\n");
+    assert_ne!(mine, shipped);
+    std::fs::write(d.path().join("mine.toml"), mine).unwrap();
+    let o = redm(&["experiment", "zero-data", "--config", "mine.toml", "--quick", "--quiet", "--set", "redm.e_total=1"], d.path());
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(text(&o).matches("expert-cache").count(), 5, "{}", text(&o));
     let second = std::fs::read_dir(d.path().join("runs/inverted-pendulum/experiment-zero-data")).unwrap().map(|e| e.unwrap().path()).find(|p| p != exp).unwrap();
     assert!(!second.join("inverted-pendulum/expert_1").exists());
+    let used = std::fs::read_to_string(second.join("inverted-pendulum/seed_0/config.toml")).unwrap();
+    assert!(used.contains("lambda = 0.125") && used.contains("e_total = 1"), "{used}");
+    assert!(std::fs::read_to_string(second.join("summary.md")).unwrap().contains("mine.toml"));
     let expert_col = |csv: &str| -> Vec<String> { csv.lines().skip(1).map(|l| l.split(',').nth(6).unwrap().to_string()).collect() };
     assert_eq!(expert_col(&csv), expert_col(&std::fs::read_to_string(second.join("zero_data.csv")).unwrap()));
 }
