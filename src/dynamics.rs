@@ -267,6 +267,18 @@ impl GaussianEnsemble {
         });
     }
 
+    /// A copy in which every member sees the action negated, T'(s, a) = T(s, −a): the action
+    /// rows of the first layer and the action part of the input scaler's mean change sign.
+    pub fn mirrored_actions(&self) -> Result<GaussianEnsemble> {
+        let m = self.select(&(0..self.members).collect::<Vec<_>>())?;
+        let (o, a) = (self.obs_dim, self.act_dim);
+        tch::no_grad(|| {
+            let _ = m.layers[0].weight.narrow(1, o, a).g_mul_scalar_(-1.0);
+            let _ = m.scaler_mu.narrow(-1, o, a).g_mul_scalar_(-1.0);
+        });
+        Ok(m)
+    }
+
     /// Adds the fixed kinematic part Δpos += dt · vel for each `(position, velocity, dt)` link
     /// ([`crate::tasks::Task::kinematics`]) to every member's mean Δs, before the network's own
     /// output: a fresh candidate integrates positions from velocities as any physical system does.
@@ -575,6 +587,25 @@ mod tests {
         back.set_kinematic_prior(&[]);
         back.load(&p).unwrap();
         assert!(bool::try_from(back.forward(&s, &a).0.allclose(&with, 0.0, 0.0, false)).unwrap());
+    }
+
+    /// The mirrored copy predicts at (s, a) what the original predicts at (s, −a), also with a
+    /// non-zero scaler mean and a kinematic prior, and leaves the original alone.
+    #[test]
+    fn mirrored_actions_negate_the_action() {
+        let cfg = small_cfg();
+        let mut m = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
+        m.set_scaler(&Tensor::from_slice(&[0.1f32, -0.2, 0.3, 0.5, -0.7]), &Tensor::from_slice(&[1.0f32, 2.0, 0.5, 1.5, 3.0]));
+        m.set_kinematic_prior(&[(0, 2, 0.05)]);
+        let (s, a) = (Tensor::randn([7, 3], (Kind::Float, Device::Cpu)), Tensor::randn([7, 2], (Kind::Float, Device::Cpu)));
+        let before = m.forward(&s, &a);
+        let twin = m.mirrored_actions().unwrap();
+        let (mean, logvar) = twin.forward(&s, &a);
+        let (want_mean, want_logvar) = m.forward(&s, &(-&a));
+        assert!(bool::try_from(mean.allclose(&want_mean, 1e-5, 1e-5, false)).unwrap());
+        assert!(bool::try_from(logvar.allclose(&want_logvar, 1e-5, 1e-5, false)).unwrap());
+        assert!(!bool::try_from(mean.allclose(&before.0, 1e-3, 1e-3, false)).unwrap(), "the action must matter");
+        assert!(bool::try_from(m.forward(&s, &a).0.allclose(&before.0, 0.0, 0.0, false)).unwrap());
     }
 
     fn small_cfg() -> DynamicsConfig {

@@ -465,7 +465,7 @@ fn real_main(cli: Cli) -> Result<()> {
             sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
             let models = if config.finetune.model_rollouts_per_episode > 0 {
                 let set = redm::rehearsal::load_candidates(&run_dir, &config, redm::rehearsal::CandidateSet::Generated, device)?;
-                Some(redm::dynamics::GaussianEnsemble::stack(&set.iter().collect::<Vec<_>>())?)
+                Some(redm::rehearsal::rehearsal_set(&set, &config.redm)?)
             } else {
                 None
             };

@@ -156,6 +156,11 @@ pub struct RedmConfig {
     /// change. Without it no generic candidate has the pendulum's Δθ = dt·θ̇, so a velocity kick
     /// costs nothing in rehearsal and kills in reality. Off: the paper's generic models.
     pub kinematic_prior: bool,
+    /// Beyond the paper: the policy rehearses in every candidate and in its action-mirrored twin
+    /// T(s, −a) ([`GaussianEnsemble::mirrored_actions`]). Task knowledge does not fix the sign of
+    /// the actuation; a set whose candidates mostly push the wrong way teaches a blind first push
+    /// that fails for real, while a mirrored set leaves the sign to be read from the context.
+    pub mirror_actions: bool,
     /// What a candidate's inputs are standardised by: `bounds` (midpoint and half-range of the
     /// state bounds) or `rehearsal` (mean and std of the rehearsal initial states, the scale
     /// states take in rollouts; much smaller than loose velocity bounds).
@@ -210,6 +215,7 @@ impl Default for RedmConfig {
             model_max_std: 1.28,
             model_gain: vec![1.0],
             kinematic_prior: false,
+            mirror_actions: false,
             model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
             generation_rollouts: 64,
@@ -950,7 +956,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         let (model, gen) = generate_candidate(task, cfg, &sac, None, device)?;
         models.push(model);
         random_models.push(new_candidate(task, cfg, device)?);
-        let stacked = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>())?;
+        let stacked = rehearsal_set(&models, cfg)?;
         let pol = optimize_policy(task, cfg, &mut sac, &mut buffer, &stacked, device)?;
         let mut rec = record! {
             "iteration" => k + 1, "models" => models.len(),
@@ -964,7 +970,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         if let Some(env) = eval_env.as_mut().filter(|_| (k + 1) % cfg.eval_every == 0 || k + 1 == cfg.e_total) {
             let mut actor = ContextActor::new(&sac, task, device);
             let res = evaluate(env, &mut actor, config.eval.episodes, config.run.seed + 10_000)?;
-            let random_stack = GaussianEnsemble::stack(&random_models.iter().collect::<Vec<_>>())?;
+            let random_stack = rehearsal_set(&random_models, cfg)?;
             rec.insert("real_return_mean".into(), res.mean.into());
             rec.insert("real_return_std".into(), res.std.into());
             rec.insert("min_model_error".into(), minimal_model_error(&stacked, &actor.transitions, task, device).into());
@@ -988,6 +994,13 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     Ok(Trained { sac, models, run })
 }
 
+/// The set the policy rehearses in (and is scored and fine-tuned in): the candidates stacked,
+/// with `redm.mirror_actions` followed by their action-mirrored twins.
+pub fn rehearsal_set(models: &[GaussianEnsemble], cfg: &RedmConfig) -> Result<GaussianEnsemble> {
+    let twins = if cfg.mirror_actions { models.iter().map(GaussianEnsemble::mirrored_actions).collect::<Result<Vec<_>>>()? } else { vec![] };
+    GaussianEnsemble::stack(&models.iter().chain(&twins).collect::<Vec<_>>())
+}
+
 /// The policy after iteration `k` (1-based) of the run in `dir`.
 fn snapshot_path(dir: &Path, k: usize) -> std::path::PathBuf {
     dir.join("checkpoints").join("snapshots").join(format!("policy_{k:03}.safetensors"))
@@ -998,7 +1011,7 @@ fn snapshot_path(dir: &Path, k: usize) -> std::path::PathBuf {
 /// `final_policy = best-in-candidates`, loads the best one into `sac` and the checkpoint.
 fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsemble], run: &RunDir, metrics: &mut MetricsWriter, device: Device) -> Result<()> {
     let (task, cfg) = (config.run.task, &config.redm);
-    let set = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>())?;
+    let set = rehearsal_set(models, cfg)?;
     tch::manual_seed(config.run.seed as i64 * 1_000_003 - 2);
     let starts = initial_states(task, cfg, cfg.policy_rollouts.max(64), device);
     let mut best = (f64::NEG_INFINITY, cfg.e_total);
@@ -1115,6 +1128,23 @@ mod tests {
         let e = Tensor::randn([6, 4], (Kind::Float, Device::Cpu));
         let want = (mean + (logvar * 0.5).exp() * &e) * m.delta_scale() + &s;
         assert!(bool::try_from(m.step_with_noise(&s, &a, &e).allclose(&want, 1e-6, 1e-6, false)).unwrap());
+    }
+
+    /// With `mirror_actions` the rehearsal set is the candidates followed by their mirrored
+    /// twins (member i + n answers (s, a) as member i answers (s, −a)); without, the candidates.
+    #[test]
+    fn rehearsal_set_appends_mirrored_twins() {
+        let task = Task::InvertedPendulum;
+        let cfg = RedmConfig { model_gain: vec![20.0], ..RedmConfig::default() };
+        let models: Vec<GaussianEnsemble> = (0..2).map(|_| new_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
+        assert_eq!(rehearsal_set(&models, &cfg).unwrap().members, 2);
+        let set = rehearsal_set(&models, &RedmConfig { mirror_actions: true, ..cfg.clone() }).unwrap();
+        assert_eq!(set.members, 4);
+        let (s, a) = (Tensor::randn([5, 4], (Kind::Float, Device::Cpu)) * 0.1, Tensor::rand([5, 1], (Kind::Float, Device::Cpu)) * 3.0);
+        let plain = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap();
+        let (here, _) = set.forward(&s, &a);
+        assert!(bool::try_from(here.narrow(0, 0, 2).allclose(&plain.forward(&s, &a).0, 1e-6, 1e-6, false)).unwrap());
+        assert!(bool::try_from(here.narrow(0, 2, 2).allclose(&plain.forward(&s, &(-&a)).0, 1e-5, 1e-5, false)).unwrap());
     }
 
     #[test]
