@@ -720,13 +720,14 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
             }
         }
     }
+    let first = args.task_base(tasks[0], &quick_ov)?;
     let md = format!(
         "# {} (paper Section 4.3)\n\nD4RL-normalised scores (mean ± std over seeds {:?}) of policies trained on redm-collected data from gravity 1.0 (`redm collect`, {} transitions per dataset{}), evaluated with {} deterministic episodes. Configs: {}{}. Wall time {:.0} s.\n\n{md}",
         if limited { "Limited data: Table 1 / Table 4" } else { "Mismatched dynamics: Table 5" },
         args.seeds,
-        args.task_base(tasks[0], &quick_ov)?.collect.size,
+        first.collect.size,
         if limited { ", cut to the sizes in the first column" } else { "" },
-        args.task_base(tasks[0], &quick_ov)?.eval.episodes,
+        first.eval.episodes,
         args.config_source("`configs/<task>.toml` (Table 3)"),
         if args.quick { ", quick settings" } else { "" },
         start.elapsed().as_secs_f64()

@@ -333,24 +333,22 @@ fn real_main(cli: Cli) -> Result<()> {
                 Box::new(Policy::Random { act_dim: task.act_dim(), bound: task.action_bound(), rng: rand::SeedableRng::seed_from_u64(rand::Rng::random(&mut rng)) })
             } else if path.extension().is_some_and(|e| e == "pt") {
                 Box::new(redm::eval::ContextActor::from_torchscript(&path, task, device)?)
-            } else if path.join("checkpoints").join("td3bc.safetensors").exists() {
+            } else if ["td3bc.safetensors", "policy.safetensors"].iter().any(|f| path.join("checkpoints").join(f).exists()) {
                 let cfg = Config::load(Some(&path.join("config.toml")), &[])?;
                 if cfg.run.task != task {
                     bail!("{}: the run trained {}, not {task}", path.display(), cfg.run.task);
                 }
-                td3bc_holder = redm::offline::load_td3bc(&cfg, &path, device)?;
-                Box::new(redm::rl::td3bc::Td3BcActor(&td3bc_holder))
-            } else if path.join("checkpoints").join("policy.safetensors").exists() {
-                let cfg = Config::load(Some(&path.join("config.toml")), &[])?;
-                if cfg.run.task != task {
-                    bail!("{}: the run trained {}, not {task}", path.display(), cfg.run.task);
+                if path.join("checkpoints").join("td3bc.safetensors").exists() {
+                    td3bc_holder = redm::offline::load_td3bc(&cfg, &path, device)?;
+                    Box::new(redm::rl::td3bc::Td3BcActor(&td3bc_holder))
+                } else {
+                    let mut sac = redm::rehearsal::new_policy(&cfg, device)?;
+                    sac.load(&path.join("checkpoints").join("policy.safetensors"))?;
+                    sac_holder = sac;
+                    Box::new(redm::eval::ContextActor::new(&sac_holder, task, device))
                 }
-                let mut sac = redm::rehearsal::new_policy(&cfg, device)?;
-                sac.load(&path.join("checkpoints").join("policy.safetensors"))?;
-                sac_holder = sac;
-                Box::new(redm::eval::ContextActor::new(&sac_holder, task, device))
             } else {
-                bail!("--policy {spec}: expected `random`, a policy.pt written by `redm export`, or a run directory with checkpoints/policy.safetensors");
+                bail!("--policy {spec}: expected `random`, a policy.pt written by `redm export`, or a run directory with checkpoints/policy.safetensors (or td3bc.safetensors)");
             };
             // Build the env before creating the run dir: a missing venv must not leave an empty run.
             let mut env = GymEnv::for_task(task, Some(param))?;
