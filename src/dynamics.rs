@@ -7,6 +7,7 @@
 
 use crate::nn::EnsembleLinear;
 use crate::rl::ppo::GaussianPolicy;
+use crate::tasks::Link;
 use anyhow::{bail, Context, Result};
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -70,6 +71,10 @@ pub struct GaussianEnsemble {
     /// Fixed linear part of the mean Δs in state units, Δs += K s, one [o, o] per member
     /// (`set_kinematic_prior`); None: the network alone.
     prior: Option<Tensor>,
+    /// Fixed rotation of (cos, sin) pairs, one [2, o, o] per member: rates R (φ = R s, the turn
+    /// of each cos/sin coordinate in one step) and signed partners P, Δs += s ⊙ (cos φ − 1) +
+    /// (P s) ⊙ sin φ (`set_kinematic_prior` with [`Link::Angle`]); None: no angle links.
+    rotation: Option<Tensor>,
     elite_mask: Tensor,
     pub obs_dim: i64,
     pub act_dim: i64,
@@ -131,6 +136,7 @@ impl GaussianEnsemble {
             scaler_std,
             target_scale,
             prior: None,
+            rotation: None,
             elite_mask,
             obs_dim,
             act_dim,
@@ -176,6 +182,10 @@ impl GaussianEnsemble {
             prior: models.iter().any(|m| m.prior.is_some()).then(|| {
                 let o = first.obs_dim;
                 var("kinematic_prior", cat(&|m| m.prior.as_ref().map_or_else(|| Tensor::zeros([m.members, o, o], (Kind::Float, m.vs.device())), |k| k.shallow_clone())))
+            }),
+            rotation: models.iter().any(|m| m.rotation.is_some()).then(|| {
+                let o = first.obs_dim;
+                var("kinematic_rotation", cat(&|m| m.rotation.as_ref().map_or_else(|| Tensor::zeros([m.members, 2, o, o], (Kind::Float, m.vs.device())), |k| k.shallow_clone())))
             }),
             elite_mask: var("elite_mask", Tensor::ones([members], (Kind::Float, first.vs.device()))),
             obs_dim: first.obs_dim,
@@ -238,6 +248,7 @@ impl GaussianEnsemble {
                 scaler_std: var("scaler_std", &full.scaler_std),
                 target_scale: var("target_scale", &full.target_scale),
                 prior: full.prior.as_ref().map(|k| var("kinematic_prior", k)),
+                rotation: full.rotation.as_ref().map(|k| var("kinematic_rotation", k)),
                 elite_mask: root.var_copy("elite_mask", &Tensor::ones([idx.len() as i64], (Kind::Float, self.vs.device()))),
                 obs_dim: self.obs_dim,
                 act_dim: self.act_dim,
@@ -279,22 +290,40 @@ impl GaussianEnsemble {
         Ok(m)
     }
 
-    /// Adds the fixed kinematic part Δpos += dt · vel for each `(position, velocity, dt)` link
-    /// ([`crate::tasks::Task::kinematics`]) to every member's mean Δs, before the network's own
-    /// output: a fresh candidate integrates positions from velocities as any physical system does.
+    /// Adds the fixed kinematic part of each [`Link`] ([`crate::tasks::Task::kinematics`]) to
+    /// every member's mean Δs, before the network's own output: Δpos += dt · vel for a position,
+    /// and for an angle observed as (cos θ, sin θ) the turn by φ = dt · θ̇,
+    /// Δcos = cos θ (cos φ − 1) − sin θ sin φ, Δsin = sin θ (cos φ − 1) + cos θ sin φ. A fresh
+    /// candidate thus moves its positions as its velocities say, as any physical system does.
     /// Not trainable, saved with the model.
-    pub fn set_kinematic_prior(&mut self, links: &[(usize, usize, f64)]) {
+    pub fn set_kinematic_prior(&mut self, links: &[Link]) {
         let o = self.obs_dim as usize;
-        let mut k = vec![0f32; o * o];
-        for &(pos, vel, dt) in links {
-            k[pos * o + vel] = dt as f32;
+        let (mut k, mut rate, mut partner) = (vec![0f32; o * o], vec![0f32; o * o], vec![0f32; o * o]);
+        for &link in links {
+            match link {
+                Link::Linear { pos, vel, dt } => k[pos * o + vel] = dt as f32,
+                Link::Angle { cos, sin, vel, dt } => {
+                    rate[cos * o + vel] = dt as f32;
+                    rate[sin * o + vel] = dt as f32;
+                    partner[cos * o + sin] = -1.0;
+                    partner[sin * o + cos] = 1.0;
+                }
+            }
         }
-        let k = Tensor::from_slice(&k).view([1, self.obs_dim, self.obs_dim]).expand([self.members, self.obs_dim, self.obs_dim], false);
+        let (e, od) = (self.members, self.obs_dim);
+        let per_member = |v: &[f32], shape: &[i64]| Tensor::from_slice(v).view(shape).unsqueeze(0).expand([&[e][..], shape].concat(), false);
         let root = self.vs.root();
-        let var = self.prior.get_or_insert_with(|| root.zeros_no_train("kinematic_prior", &[self.members, self.obs_dim, self.obs_dim]));
+        let var = self.prior.get_or_insert_with(|| root.zeros_no_train("kinematic_prior", &[e, od, od]));
         tch::no_grad(|| {
-            let _ = var.copy_(&k);
+            let _ = var.copy_(&per_member(&k, &[od, od]));
         });
+        if links.iter().any(|l| matches!(l, Link::Angle { .. })) {
+            let var = self.rotation.get_or_insert_with(|| root.zeros_no_train("kinematic_rotation", &[e, 2, od, od]));
+            let both: Vec<f32> = rate.iter().chain(&partner).copied().collect();
+            tch::no_grad(|| {
+                let _ = var.copy_(&per_member(&both, &[2, od, od]));
+            });
+        }
     }
 
     /// Scale of the Δs outputs.
@@ -316,9 +345,15 @@ impl GaussianEnsemble {
         }
         let out = h.size()[h.dim() - 1] / 2;
         let mut mean = h.narrow(-1, 0, out);
-        if let Some(k) = &self.prior {
-            // [B, o] or [E, B, o] @ [E, o, o]ᵀ -> [E, B, o], in output units.
-            let fixed = obs.matmul(&k.transpose(1, 2)) / self.delta_scale();
+        if self.prior.is_some() || self.rotation.is_some() {
+            // [B, o] or [E, B, o] @ [E, o, o]ᵀ -> [E, B, o], in state units.
+            let mut fixed = self.prior.as_ref().map(|k| obs.matmul(&k.transpose(1, 2)));
+            if let Some(r) = &self.rotation {
+                let phi = obs.matmul(&r.select(1, 0).transpose(1, 2));
+                let turn = obs * (phi.cos() - 1.0) + obs.matmul(&r.select(1, 1).transpose(1, 2)) * phi.sin();
+                fixed = Some(fixed.map_or_else(|| turn.shallow_clone(), |f| f + &turn));
+            }
+            let fixed = fixed.expect("a prior or a rotation") / self.delta_scale();
             let o = self.obs_dim;
             mean = if self.predict_reward { Tensor::cat(&[&(mean.narrow(-1, 0, o) + fixed), &mean.narrow(-1, o, 1)], -1) } else { mean + fixed };
         }
@@ -557,7 +592,7 @@ mod tests {
         let (s, a) = (Tensor::randn([6, 3], (Kind::Float, Device::Cpu)), Tensor::randn([6, 1], (Kind::Float, Device::Cpu)));
         let (plain, plain_lv) = m.forward(&s, &a);
         let (d, d2) = (0.04, 0.5);
-        m.set_kinematic_prior(&[(0, 2, d), (1, 2, d2)]);
+        m.set_kinematic_prior(&[Link::Linear { pos: 0, vel: 2, dt: d }, Link::Linear { pos: 1, vel: 2, dt: d2 }]);
         let (with, with_lv) = m.forward(&s, &a);
         // Output units: Δs / scale, so the fixed part is dt · v / scale per position.
         let v = s.select(-1, 2);
@@ -589,6 +624,49 @@ mod tests {
         assert!(bool::try_from(back.forward(&s, &a).0.allclose(&with, 0.0, 0.0, false)).unwrap());
     }
 
+    /// An angle link turns the (cos, sin) pair by dt · θ̇ on top of the network's Δs: a point on
+    /// the unit circle stays on it when the network adds nothing, the other outputs are left
+    /// alone, and stacking and save/load keep the rotation.
+    #[test]
+    fn kinematic_prior_turns_angle_pairs() {
+        let cfg = small_cfg();
+        // obs [cos θ, sin θ, θ̇, x, ẋ]: one angle and one linear link.
+        let mut m = GaussianEnsemble::new(5, 1, &cfg, Device::Cpu).unwrap();
+        m.set_target_scale(&Tensor::from_slice(&[0.5f32, 2.0, 4.0, 1.0, 3.0, 1.0]));
+        let n = 8;
+        let theta = Tensor::rand([n], (Kind::Float, Device::Cpu)) * 6.0 - 3.0;
+        let (w, x, xd) = (Tensor::randn([n], (Kind::Float, Device::Cpu)) * 3.0, Tensor::randn([n], (Kind::Float, Device::Cpu)), Tensor::randn([n], (Kind::Float, Device::Cpu)));
+        let s = Tensor::stack(&[theta.cos(), theta.sin(), w.shallow_clone(), x, xd.shallow_clone()], -1);
+        let a = Tensor::randn([n, 1], (Kind::Float, Device::Cpu));
+        let (plain, plain_lv) = m.forward(&s, &a);
+        let dt = 0.2;
+        m.set_kinematic_prior(&[Link::Angle { cos: 0, sin: 1, vel: 2, dt }, Link::Linear { pos: 3, vel: 4, dt: 0.05 }]);
+        let (with, with_lv) = m.forward(&s, &a);
+        assert!(bool::try_from(with_lv.allclose(&plain_lv, 0.0, 0.0, false)).unwrap());
+        // In state units: the fixed part is the turned pair minus the pair, and dt · ẋ for x.
+        let fixed = (&with - &plain).narrow(-1, 0, 5) * m.delta_scale();
+        // The reward output (last) has no kinematic part.
+        assert!(bool::try_from(with.select(-1, 5).allclose(&plain.select(-1, 5), 0.0, 0.0, false)).unwrap());
+        let turned = &theta + &w * dt;
+        let want = Tensor::stack(&[turned.cos() - theta.cos(), turned.sin() - theta.sin(), w.zeros_like(), &xd * 0.05, xd.zeros_like()], -1).unsqueeze(0);
+        assert!(bool::try_from(fixed.allclose(&want, 1e-4, 1e-4, false)).unwrap(), "{fixed} vs {want}");
+        // With the network's part removed the next pair lies on the unit circle.
+        let next = &s + &fixed.select(0, 0);
+        let radius = next.select(-1, 0).square() + next.select(-1, 1).square();
+        assert!(bool::try_from(radius.allclose(&radius.ones_like(), 1e-4, 1e-4, false)).unwrap());
+        // Stacked with a plain model and saved/loaded, the rotation stays with its member.
+        let other = GaussianEnsemble::new(5, 1, &cfg, Device::Cpu).unwrap();
+        let st = GaussianEnsemble::stack(&[&other, &m]).unwrap();
+        assert!(bool::try_from(st.forward(&s, &a).0.narrow(0, 3, 3).allclose(&with, 1e-5, 1e-5, false)).unwrap());
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.safetensors");
+        m.save(&p).unwrap();
+        let mut back = GaussianEnsemble::new(5, 1, &cfg, Device::Cpu).unwrap();
+        back.set_kinematic_prior(&[Link::Angle { cos: 0, sin: 1, vel: 2, dt: 1.0 }]);
+        back.load(&p).unwrap();
+        assert!(bool::try_from(back.forward(&s, &a).0.allclose(&with, 0.0, 0.0, false)).unwrap());
+    }
+
     /// The mirrored copy predicts at (s, a) what the original predicts at (s, −a), also with a
     /// non-zero scaler mean and a kinematic prior, and leaves the original alone.
     #[test]
@@ -596,7 +674,7 @@ mod tests {
         let cfg = small_cfg();
         let mut m = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
         m.set_scaler(&Tensor::from_slice(&[0.1f32, -0.2, 0.3, 0.5, -0.7]), &Tensor::from_slice(&[1.0f32, 2.0, 0.5, 1.5, 3.0]));
-        m.set_kinematic_prior(&[(0, 2, 0.05)]);
+        m.set_kinematic_prior(&[Link::Linear { pos: 0, vel: 2, dt: 0.05 }]);
         let (s, a) = (Tensor::randn([7, 3], (Kind::Float, Device::Cpu)), Tensor::randn([7, 2], (Kind::Float, Device::Cpu)));
         let before = m.forward(&s, &a);
         let twin = m.mirrored_actions().unwrap();

@@ -156,6 +156,10 @@ pub struct RedmConfig {
     /// change. Without it no generic candidate has the pendulum's Δθ = dt·θ̇, so a velocity kick
     /// costs nothing in rehearsal and kills in reality. Off: the paper's generic models.
     pub kinematic_prior: bool,
+    /// Each candidate's kinematic step length as a multiple of the task's ([`Task::kinematics`]),
+    /// drawn log-uniformly from [lo, hi] per candidate (one value: fixed). Where the step length
+    /// is the parameter the paper varies (Acrobot's dt), a range keeps the prior from knowing it.
+    pub kinematic_dt_scale: Vec<f64>,
     /// Beyond the paper: the policy rehearses in every candidate and in its action-mirrored twin
     /// T(s, −a) ([`GaussianEnsemble::mirrored_actions`]). Task knowledge does not fix the sign of
     /// the actuation; a set whose candidates mostly push the wrong way teaches a blind first push
@@ -215,6 +219,7 @@ impl Default for RedmConfig {
             model_max_std: 1.28,
             model_gain: vec![1.0],
             kinematic_prior: false,
+            kinematic_dt_scale: vec![1.0],
             mirror_actions: false,
             model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
@@ -247,13 +252,15 @@ impl RedmConfig {
         if self.e_total == 0 {
             bail!("key `redm.e_total`: expected at least 1 iteration");
         }
-        match self.model_gain[..] {
-            [g] if g > 0.0 => {}
-            [lo, hi] if lo > 0.0 && hi >= lo => {}
-            _ => bail!("key `redm.model_gain`: expected [gain] or [lo, hi] with 0 < lo <= hi, got {:?}", self.model_gain),
+        for (key, range) in [("model_gain", &self.model_gain), ("kinematic_dt_scale", &self.kinematic_dt_scale)] {
+            match range[..] {
+                [g] if g > 0.0 => {}
+                [lo, hi] if lo > 0.0 && hi >= lo => {}
+                _ => bail!("key `redm.{key}`: expected [value] or [lo, hi] with 0 < lo <= hi, got {range:?}"),
+            }
         }
         if self.kinematic_prior && task.kinematics().is_empty() {
-            bail!("key `redm.kinematic_prior`: {task} observes no position/velocity pair (its angles are cos/sin), so there is no kinematic prior to add; set it to false");
+            bail!("key `redm.kinematic_prior`: {task} observes no position/velocity pair, so there is no kinematic prior to add; set it to false");
         }
         Ok(())
     }
@@ -280,16 +287,19 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
     let mu = Tensor::cat(&[mid, Tensor::zeros([act], (Kind::Float, device))], 0);
     let std = Tensor::cat(&[spread, Tensor::full([act], task.action_bound(), (Kind::Float, device))], 0);
     m.set_scaler(&mu, &std);
-    let gain = match cfg.model_gain[..] {
+    // One value is fixed; [lo, hi] is log-uniform per candidate (drawn from LibTorch's stream, so
+    // a fixed value leaves the stream as it was).
+    let draw = |range: &[f64]| match range[..] {
         [lo, hi] => (lo.ln() + Tensor::rand([1], (Kind::Double, Device::Cpu)).double_value(&[0]) * (hi / lo).ln()).exp(),
-        _ => cfg.model_gain[0],
+        _ => range[0],
     };
-    m.scale_mean_output(gain);
+    m.scale_mean_output(draw(&cfg.model_gain));
     let scale: Vec<f32> = half.iter().map(|h| h * cfg.delta_scale as f32).collect();
     m.set_target_scale(&Tensor::from_slice(&scale).to_device(device));
     m.set_max_std(cfg.model_max_std);
     if cfg.kinematic_prior {
-        m.set_kinematic_prior(&task.kinematics());
+        let k = draw(&cfg.kinematic_dt_scale);
+        m.set_kinematic_prior(&task.kinematics().iter().map(|l| l.scaled(k)).collect::<Vec<_>>());
     }
     Ok(m)
 }
@@ -300,7 +310,7 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
 pub fn initial_states(task: Task, cfg: &RedmConfig, n: i64, device: Device) -> Tensor {
     let scale = if cfg.init_scale.len() == 1 { vec![cfg.init_scale[0] as f32; task.obs_dim()] } else { cfg.init_scale.iter().map(|&v| v as f32).collect() };
     let scale = Tensor::from_slice(&scale).to_device(device);
-    let draw = || task.clip_to_bounds(&(task.initial_states(n, device) * &scale));
+    let draw = || task.initial_states(n, &scale, device);
     let mut s = draw();
     // Bounded redraws: even a 4% acceptance rate leaves ~3e-4 of the rows terminal after 200.
     for _ in 0..200 {

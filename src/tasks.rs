@@ -36,6 +36,25 @@ pub struct TaskParam {
     pub paper_values: &'static [f64],
 }
 
+/// A kinematic link between observed coordinates ([`Task::kinematics`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Link {
+    /// position' ≈ position + dt · velocity.
+    Linear { pos: usize, vel: usize, dt: f64 },
+    /// An angle observed as (cos θ, sin θ) with θ' ≈ θ + dt · θ̇: the pair turns by dt · θ̇.
+    Angle { cos: usize, sin: usize, vel: usize, dt: f64 },
+}
+
+impl Link {
+    /// The same link with its step length multiplied by `k`.
+    pub fn scaled(self, k: f64) -> Link {
+        match self {
+            Link::Linear { pos, vel, dt } => Link::Linear { pos, vel, dt: dt * k },
+            Link::Angle { cos, sin, vel, dt } => Link::Angle { cos, sin, vel, dt: dt * k },
+        }
+    }
+}
+
 /// Gymnasium's HalfCheetah/Hopper/Walker2d forward reward is (x_after - x_before) / dt, and x is not
 /// in the observation. Task knowledge therefore uses the observed x-velocity of s' as a proxy for
 /// that one term; everything else (control cost, healthy reward, termination) is exact.
@@ -188,20 +207,22 @@ impl Task {
         }
     }
 
-    /// Kinematic links of the observation: (position index, velocity index, dt) with
-    /// position' ≈ position + dt · velocity per env step. This is knowledge of what the observed
-    /// coordinates *are* (a position and its time derivative, the env's step length), not of the
-    /// dynamics the paper's parameters change (gravity, hill shape); `redm.kinematic_prior` adds
-    /// it to fresh candidates, which a generic MLP otherwise lacks (session-3 diagnosis in
-    /// results/redm_sanity.md). Acrobot observes angles as cos/sin, so it has no linear link.
-    pub fn kinematics(self) -> Vec<(usize, usize, f64)> {
+    /// Kinematic links of the observation ([`Link`]): which observed coordinates are a position
+    /// (or an angle as cos/sin) and its time derivative, and the env's step length. This is
+    /// knowledge of what the observed coordinates *are*, not of the dynamics the paper's
+    /// parameters change (gravity, hill shape); `redm.kinematic_prior` adds it to fresh
+    /// candidates, which a generic MLP otherwise lacks (session-3 diagnosis in
+    /// results/redm_sanity.md). Acrobot's dt is its default 0.2, the parameter the paper varies:
+    /// `redm.kinematic_dt_scale` draws each candidate's step from a range around it.
+    pub fn kinematics(self) -> Vec<Link> {
         // MuJoCo v5 obs = [qpos[skip..], qvel]: qpos[j] pairs with qvel[j]; dt = frame_skip x timestep.
-        let mujoco = |skip: usize, npos: usize, dt: f64| (0..npos).map(|i| (i, npos + i + skip, dt)).collect();
+        let mujoco = |skip: usize, npos: usize, dt: f64| (0..npos).map(|i| Link::Linear { pos: i, vel: npos + i + skip, dt }).collect();
         match self {
             Task::InvertedPendulum => mujoco(0, 2, 0.04),
             // x += v with v already updated: Δx ≈ v (plus the learned part).
-            Task::MountainCar => vec![(0, 1, 1.0)],
-            Task::Acrobot => vec![],
+            Task::MountainCar => vec![Link::Linear { pos: 0, vel: 1, dt: 1.0 }],
+            // obs [cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2]; one RK4 step of dt per env step.
+            Task::Acrobot => vec![Link::Angle { cos: 0, sin: 1, vel: 4, dt: 0.2 }, Link::Angle { cos: 2, sin: 3, vel: 5, dt: 0.2 }],
             Task::HalfCheetah => mujoco(1, 8, 0.05),
             Task::Hopper => mujoco(1, 5, 0.008),
             Task::Walker2d => mujoco(1, 8, 0.008),
@@ -278,11 +299,25 @@ impl Task {
         }
     }
 
-    /// Rehearsal initial states: N(0, I) as in the paper (Section 4.1), clipped to the state bounds
-    /// so that every start is a reachable state. [n, obs_dim] float32.
-    pub fn initial_states(self, n: i64, device: Device) -> Tensor {
-        let s = Tensor::randn([n, self.obs_dim() as i64], (Kind::Float, device));
-        self.clip_to_bounds(&s)
+    /// Rehearsal initial states: N(0, diag(scale²)) over the state as in the paper (Section 4.1,
+    /// scale 1), clipped to the state bounds so that every start is a reachable state; `scale`
+    /// is [obs_dim]. An angle observed as (cos θ, sin θ) ([`Link::Angle`]) is drawn as
+    /// θ ~ N(0, scale_cos²) and observed as such, so that its pair lies on the unit circle as
+    /// every real observation does (Acrobot: θ = 0 is hanging down). [n, obs_dim] float32.
+    pub fn initial_states(self, n: i64, scale: &Tensor, device: Device) -> Tensor {
+        let z = Tensor::randn([n, self.obs_dim() as i64], (Kind::Float, device));
+        let s = self.clip_to_bounds(&(self.clip_to_bounds(&z) * scale));
+        let angles: Vec<(usize, usize)> = self.kinematics().into_iter().filter_map(|l| if let Link::Angle { cos, sin, .. } = l { Some((cos, sin)) } else { None }).collect();
+        if angles.is_empty() {
+            return s;
+        }
+        let mut cols: Vec<Tensor> = (0..self.obs_dim() as i64).map(|i| s.select(1, i)).collect();
+        for (cos, sin) in angles {
+            let theta = z.select(1, cos as i64) * scale.select(0, cos as i64);
+            cols[sin] = theta.sin();
+            cols[cos] = theta.cos();
+        }
+        Tensor::stack(&cols, 1)
     }
 
     /// [`Task::state_bounds`] as float tensors on `device`. Tracing records a tensor made from a
@@ -364,12 +399,20 @@ mod tests {
             assert_eq!(lo.len(), t.obs_dim());
             assert_eq!(hi.len(), t.obs_dim());
             assert!(lo.iter().zip(&hi).all(|(l, h)| l < h), "{t}");
-            let s = t.initial_states(512, Device::Cpu);
+            let s = t.initial_states(512, &Tensor::ones([t.obs_dim() as i64], (Kind::Float, Device::Cpu)), Device::Cpu);
             assert_eq!(s.size(), [512, t.obs_dim() as i64]);
             let lo = Tensor::from_slice(&lo).to_kind(Kind::Float);
             let hi = Tensor::from_slice(&hi).to_kind(Kind::Float);
             assert!(bool::try_from(s.ge_tensor(&lo).all()).unwrap());
             assert!(bool::try_from(s.le_tensor(&hi).all()).unwrap());
+            // Angles observed as cos/sin start on the unit circle, spread around it.
+            for link in t.kinematics() {
+                if let Link::Angle { cos, sin, .. } = link {
+                    let r = s.select(1, cos as i64).square() + s.select(1, sin as i64).square();
+                    assert!(bool::try_from(r.allclose(&r.ones_like(), 1e-5, 1e-5, false)).unwrap(), "{t}");
+                    assert!(s.select(1, sin as i64).std(false).double_value(&[]) > 0.5, "{t}");
+                }
+            }
         }
     }
 
