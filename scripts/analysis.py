@@ -8,6 +8,11 @@
         paper Figure 4 (the policy's state trajectories in the real env and in candidate models,
         from the same start) and Figure 5 (t-SNE of the policy's rollouts in ten candidates, ReDM
         vs M^random), written to RUN_DIR/plots with the numbers in RUN_DIR/plots/analysis.json
+    python scripts/analysis.py eligibility RUN_DIR [--param P] [--starts 100] [--seed 0] [--out e.json]
+        r^e (paper Eq. 3, redm's random-shooting planner: best discounted return of N uniform-random
+        action sequences of the run's planner horizon) from rehearsal-like starts, in the real env
+        and in every exported candidate on the same starts and actions: how eligible the real
+        dynamics are by the criterion the generator maximises
 
 Candidate modules step with `forward(obs, act, noise) -> [s' | r | terminal]`; the figures use the
 mean model (noise 0), so the curves show each model's dynamics, not its sampled noise.
@@ -179,6 +184,123 @@ def cmd_figures(args):
     print(json.dumps(summary))
 
 
+
+def set_real_state(env, task, obs):
+    """Puts the real env in the state observed as `obs` (classic tasks: the observation is the state)."""
+    u = env.unwrapped
+    if task == "acrobot":
+        u.state = np.array([np.arctan2(obs[1], obs[0]), np.arctan2(obs[3], obs[2]), obs[4], obs[5]])
+    elif task == "mountain-car":
+        u.state = np.array(obs, dtype=np.float64)
+    elif task == "inverted-pendulum":
+        u.set_state(np.array(obs[:2], dtype=np.float64), np.array(obs[2:], dtype=np.float64))
+    else:
+        sys.exit(f"analysis.py eligibility: setting the state of {task} from its observation is not supported")
+
+
+def rehearsal_starts(task, redm_cfg, bounds, n, rng):
+    """Starts like redm's `rehearsal::initial_states`: N(0, diag(init_scale^2)) over the state,
+    angles observed as cos/sin drawn as angles, clipped to the state bounds, not terminal."""
+    low, high = np.array(bounds["low"]), np.array(bounds["high"])
+    o = len(low)
+    scale = np.broadcast_to(np.array(redm_cfg.get("init_scale", [1.0]), dtype=np.float64), (o,))
+    angles = [(0, 1), (2, 3)] if task == "acrobot" else []
+    out = []
+    while len(out) < n:
+        z = rng.standard_normal(o)
+        s = np.clip(np.clip(z, low, high) * scale, low, high)
+        for c, si in angles:
+            s[c], s[si] = np.cos(z[c] * scale[c]), np.sin(z[c] * scale[c])
+        if not start_is_terminal(task, s):
+            out.append(s.astype(np.float32))
+    return np.stack(out)
+
+
+def start_is_terminal(task, s):
+    """The task's terminal function (`Task::terminal`) on one state."""
+    if task == "acrobot":
+        return -s[0] - (s[0] * s[2] - s[1] * s[3]) > 1.0
+    if task == "mountain-car":
+        return s[0] >= 0.45 and s[1] >= 0.0
+    if task == "inverted-pendulum":
+        return abs(s[1]) > 0.2
+    return False
+
+
+def cmd_eligibility(args):
+    import tomllib
+
+    with open(os.path.join(args.run_dir, "config.toml"), "rb") as f:
+        cfg = tomllib.load(f)
+    export = os.path.join(args.run_dir, "export")
+    with open(os.path.join(export, "policy.json")) as f:
+        spec = json.load(f)
+    with open(os.path.join(export, "models", "models.json")) as f:
+        models_spec = json.load(f)
+    task, redm = spec["task"], cfg["redm"]
+    horizon, n_traj, gamma = redm["planner_horizon"], redm["planner_trajectories"], redm["planner_gamma"]
+    min_scale = redm.get("planner_min_scale", 1.0)
+    bound = spec["action_bound"] if "action_bound" in spec else 1.0
+    models = load_models(os.path.join(export, "models"))
+    rng = np.random.default_rng(args.seed)
+    starts = rehearsal_starts(task, redm, models_spec["state_bounds"], args.starts, rng)
+    n, o = starts.shape
+    a_dim = spec["output"]["shape"][1] // 3
+    # Branch j of every start draws from +-bound * min_scale^(j / (N - 1)), as redm's planner does.
+    ranges = bound * min_scale ** (np.arange(n_traj) / max(1, n_traj - 1))
+    actions = rng.uniform(-1.0, 1.0, size=(n, n_traj, horizon, a_dim)) * ranges[None, :, None, None]
+    noise = rng.standard_normal((n, horizon, o)).astype(np.float32)  # shared by a start's branches
+
+    def best_returns(step):
+        """step(s [B, o], a [B, a], t) -> (s', r, done) over all n * N branches at once."""
+        s = np.repeat(starts, n_traj, axis=0)
+        ret, alive, reached = np.zeros(n * n_traj), np.ones(n * n_traj, dtype=bool), np.zeros(n * n_traj, dtype=bool)
+        for t in range(horizon):
+            s, r, done = step(s, actions[:, :, t].reshape(n * n_traj, a_dim), t)
+            ret += alive * gamma**t * r
+            reached |= alive & done
+            alive &= ~done
+        best = ret.reshape(n, n_traj).max(1)
+        return float(best.mean()), float(reached.reshape(n, n_traj).any(1).mean())
+
+    env = make_env(spec, args.param)
+    env.reset(seed=args.seed)
+
+    def real_step(s, a, t):
+        nxt, rew, dn = np.zeros_like(s), np.zeros(len(s)), np.zeros(len(s), dtype=bool)
+        for i in range(len(s)):
+            set_real_state(env, task, s[i])
+            obs, r, terminated, _, _ = redm_envs.step(env, a[i])
+            nxt[i], rew[i], dn[i] = obs, r, terminated
+        return nxt, rew, dn
+
+    def model_step(model):
+        def step(s, a, t):
+            with torch.no_grad():
+                eps = torch.tensor(np.repeat(noise[:, t], n_traj, axis=0))
+                out = model(torch.tensor(s, dtype=torch.float32), torch.tensor(a, dtype=torch.float32), eps).numpy()
+            return out[:, :o], out[:, o], out[:, o + 1] > 0.5
+        return step
+
+    real = best_returns(real_step)
+    cands = [best_returns(model_step(m)) for m in models]
+    floor = -sum(gamma**t for t in range(horizon)) if task == "acrobot" else None
+    result = {
+        "task": task, "param": args.param, "starts": int(n), "planner_horizon": horizon, "planner_trajectories": n_traj, "seed": args.seed,
+        "real": {"re_mean": real[0], "reach_fraction": real[1]},
+        "candidates": [{"re_mean": c[0], "reach_fraction": c[1]} for c in cands],
+        "candidates_re_mean": float(np.mean([c[0] for c in cands])),
+        "candidates_reach_fraction": float(np.mean([c[1] for c in cands])),
+        "floor": floor,
+    }
+    print(f"{task} param {args.param}: r^e real {real[0]:.2f} (a branch terminates from {real[1]:.0%} of starts); "
+          f"candidates mean {result['candidates_re_mean']:.2f} ({result['candidates_reach_fraction']:.0%}), "
+          f"range {min(c[0] for c in cands):.2f} .. {max(c[0] for c in cands):.2f} over {len(cands)}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -193,8 +315,14 @@ def main():
     f.add_argument("--param", type=float, default=None)
     f.add_argument("--steps", type=int, default=100)
     f.add_argument("--seed", type=int, default=0)
+    e = sub.add_parser("eligibility", help="r^e of the real env and of the candidates from rehearsal starts")
+    e.add_argument("run_dir")
+    e.add_argument("--param", type=float, default=None)
+    e.add_argument("--starts", type=int, default=100)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--out")
     args = parser.parse_args()
-    {"returns": cmd_returns, "figures": cmd_figures}[args.cmd](args)
+    {"returns": cmd_returns, "figures": cmd_figures, "eligibility": cmd_eligibility}[args.cmd](args)
 
 
 if __name__ == "__main__":

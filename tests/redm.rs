@@ -133,6 +133,18 @@ fn train_writes_iterations_and_resumes() {
         assert!(run.join(f).exists(), "{f} missing");
     }
 
+    // r^e of the real env and of each exported candidate from the same rehearsal starts.
+    let o = Command::new(&python).args([concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/analysis.py"), "eligibility", run.to_str().unwrap(), "--starts", "4", "--out", "elig.json"]).current_dir(d.path()).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let e: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.path().join("elig.json")).unwrap()).unwrap();
+    assert_eq!(e["candidates"].as_array().unwrap().len(), models.len());
+    // InvertedPendulum's reward is 1 per surviving step: every r^e lies in [0, Σ γ^t].
+    let top: f64 = (0..cfg.redm.planner_horizon).map(|t| cfg.redm.planner_gamma.powi(t as i32)).sum();
+    for v in std::iter::once(&e["real"]).chain(e["candidates"].as_array().unwrap()) {
+        let re = v["re_mean"].as_f64().unwrap();
+        assert!((0.0..=top + 1e-9).contains(&re), "{v}");
+    }
+
     // A corrupt checkpoint is refused with its name, never restarted from scratch.
     std::fs::write(run.join("checkpoints/policy.safetensors"), b"not a checkpoint").unwrap();
     let mut args = vec!["train", "--resume", run.to_str().unwrap(), "--set", "redm.e_total=3"];
@@ -144,6 +156,34 @@ fn train_writes_iterations_and_resumes() {
 
 /// SIGKILL in the middle of training, then `--resume`: the run completes, every iteration is
 /// logged exactly once, and a resume under another architecture is refused with the keys named.
+/// The eligibility analysis branches the real env from observed states: putting an env in the
+/// state it observed and stepping it must give what the env itself gave, for every classic task.
+#[test]
+fn analysis_puts_real_envs_in_observed_states() {
+    let python = redm::gym::venv_python().unwrap();
+    let code = r#"
+import sys, numpy as np
+sys.path.insert(0, sys.argv[1])
+import analysis, redm_envs
+for task, env_id in [("inverted-pendulum", "redm/InvertedPendulum-v5"), ("mountain-car", "redm/MountainCarContinuous-v0"), ("acrobot", "redm/AcrobotContinuous-v1")]:
+    env, twin = redm_envs.make(env_id), redm_envs.make(env_id)
+    obs, _ = env.reset(seed=3); twin.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for t in range(15):
+        a = rng.uniform(-1, 1, size=env.action_space.shape).astype(np.float32)
+        analysis.set_real_state(twin, task, obs)
+        want, _, term, _, _ = redm_envs.step(env, a)
+        got, _, _, _, _ = redm_envs.step(twin, a)
+        assert np.allclose(got, want, atol=1e-4), (task, t, got, want)
+        obs = want
+        if term:
+            break
+print("ok")
+"#;
+    let o = Command::new(&python).args(["-c", code, concat!(env!("CARGO_MANIFEST_DIR"), "/scripts")]).output().unwrap();
+    assert!(o.status.success() && text(&o).contains("ok"), "{}", text(&o));
+}
+
 #[test]
 fn killed_run_resumes_with_its_history() {
     let d = tempfile::tempdir().unwrap();
