@@ -1105,6 +1105,36 @@ mod tests {
         assert_eq!(std(&rehearsal)[4], 3.0, "actions keep their bound");
     }
 
+    /// `kinematic_dt_scale = [lo, hi]` gives each candidate one step multiple inside the range,
+    /// applied to every kinematic link; a bad range is refused by name.
+    #[test]
+    fn kinematic_dt_scale_draws_one_step_per_candidate() {
+        let task = Task::InvertedPendulum;
+        let s = Tensor::randn([16, 4], (Kind::Float, Device::Cpu)) * 0.1;
+        let a = Tensor::randn([16, 1], (Kind::Float, Device::Cpu));
+        // The step multiple of each link of a candidate drawn with `seed`: its prior in state
+        // units (the same network without the prior subtracted) over 0.04 · velocity.
+        let ks = |seed: i64, scale: Vec<f64>| {
+            let fresh = |cfg: &RedmConfig| {
+                tch::manual_seed(seed);
+                new_candidate(task, cfg, Device::Cpu).unwrap()
+            };
+            let plain = fresh(&RedmConfig::default());
+            let m = fresh(&RedmConfig { kinematic_prior: true, kinematic_dt_scale: scale, ..RedmConfig::default() });
+            let fixed = (m.forward(&s, &a).0 - plain.forward(&s, &a).0).select(0, 0) * m.delta_scale();
+            [(0, 2), (1, 3)].map(|(p, v)| f64::try_from((fixed.select(-1, p) / (s.select(-1, v) * 0.04)).mean(Kind::Double)).unwrap())
+        };
+        let [kx, kt] = ks(5, vec![1.0]);
+        assert!((kx - 1.0).abs() < 1e-3 && (kt - 1.0).abs() < 1e-3, "{kx} {kt}");
+        let (first, second) = (ks(5, vec![2.0, 3.0]), ks(6, vec![2.0, 3.0]));
+        for [kx, kt] in [first, second] {
+            assert!((kx - kt).abs() < 1e-3 && (2.0..=3.0).contains(&kx), "{kx} {kt}");
+        }
+        assert!((first[0] - second[0]).abs() > 1e-4, "each candidate draws its own step");
+        let err = format!("{:#}", RedmConfig { kinematic_dt_scale: vec![0.0], ..RedmConfig::default() }.validate(task).unwrap_err());
+        assert!(err.contains("redm.kinematic_dt_scale"), "{err}");
+    }
+
     #[test]
     fn eligibility_takes_the_best_or_the_mean_of_the_planner_branches() {
         let r = Tensor::from_slice(&[1.0f32, 5.0, 3.0, 2.0, 0.0, 4.0]).view([2, 3]);
