@@ -284,14 +284,12 @@ def cmd_eligibility(args):
 
     real = best_returns(real_step)
     cands = [best_returns(model_step(m)) for m in models]
-    floor = -sum(gamma**t for t in range(horizon)) if task == "acrobot" else None
     result = {
         "task": task, "param": args.param, "starts": int(n), "planner_horizon": horizon, "planner_trajectories": n_traj, "seed": args.seed,
         "real": {"re_mean": real[0], "reach_fraction": real[1]},
         "candidates": [{"re_mean": c[0], "reach_fraction": c[1]} for c in cands],
         "candidates_re_mean": float(np.mean([c[0] for c in cands])),
         "candidates_reach_fraction": float(np.mean([c[1] for c in cands])),
-        "floor": floor,
     }
     print(f"{task} param {args.param}: r^e real {real[0]:.2f} (a branch terminates from {real[1]:.0%} of starts); "
           f"candidates mean {result['candidates_re_mean']:.2f} ({result['candidates_reach_fraction']:.0%}), "
