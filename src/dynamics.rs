@@ -414,7 +414,9 @@ impl GaussianEnsemble {
 
     /// Supervised fit on (s, a, s', r): holdout split, a bootstrap resample per member, early stopping on
     /// >1% holdout improvements, per-member best snapshots restored at the end, elites by holdout MSE.
-    pub fn fit(&mut self, obs: &Tensor, act: &Tensor, next_obs: &Tensor, reward: Option<&Tensor>, cfg: &DynamicsConfig, rng: &mut StdRng) -> Result<FitReport> {
+    /// `log`: where each epoch's losses go as they happen (stream `dynamics_epoch`), so that a long
+    /// fit on a large dataset shows its progress in the metrics too.
+    pub fn fit(&mut self, obs: &Tensor, act: &Tensor, next_obs: &Tensor, reward: Option<&Tensor>, cfg: &DynamicsConfig, rng: &mut StdRng, mut log: Option<&mut crate::run::MetricsWriter>) -> Result<FitReport> {
         let n = obs.size()[0];
         let delta = next_obs - obs;
         let target = match (self.predict_reward, reward) {
@@ -444,6 +446,7 @@ impl GaussianEnsemble {
         let mut snapshot = self.snapshot();
         let (mut since_update, mut epochs, mut train_loss) = (0, 0, Vec::new());
         let bar = crate::run::progress(cfg.max_epochs.max(1) as u64, "dynamics");
+        let started = std::time::Instant::now();
         loop {
             // Each member trains on its own bootstrap resample, reshuffled every epoch.
             let shuffle = Tensor::stack(&(0..e).map(|_| Tensor::randperm(n_train, (Kind::Int64, device))).collect::<Vec<_>>(), 0);
@@ -469,8 +472,12 @@ impl GaussianEnsemble {
                 }
             }
             since_update = if improved.is_empty() { since_update + 1 } else { 0 };
+            let holdout_mse = crate::bench::median(&new);
             bar.inc(1);
-            bar.set_message(format!("train loss {:.4} holdout mse {:.5}", sum / batches as f64, crate::bench::median(&new)));
+            bar.set_message(format!("train loss {:.4} holdout mse {holdout_mse:.5}", sum / batches as f64));
+            if let Some(w) = log.as_deref_mut() {
+                w.log("dynamics_epoch", &crate::record! {"epoch" => epochs, "train_loss" => sum / batches as f64, "holdout_mse_median" => holdout_mse, "members_improved" => improved.len(), "epochs_since_update" => since_update, "wall_s" => started.elapsed().as_secs_f64()})?;
+            }
             if since_update >= cfg.max_epochs_since_update || (cfg.max_epochs > 0 && epochs >= cfg.max_epochs) {
                 break;
             }
@@ -705,7 +712,7 @@ mod tests {
         let r = s.sum_dim_intlist(-1, false, Kind::Float);
         let cfg = small_cfg();
         let mut m = GaussianEnsemble::new(o, a, &cfg, Device::Cpu).unwrap();
-        let rep = m.fit(&s, &act, &s_next, Some(&r), &cfg, &mut rng).unwrap();
+        let rep = m.fit(&s, &act, &s_next, Some(&r), &cfg, &mut rng, None).unwrap();
         assert!(rep.train_loss.last().unwrap() < &(rep.train_loss[0] - 1.0), "{:?}", rep.train_loss);
         assert!(rep.holdout_mse_standardised < 0.02, "{rep:?}");
         assert_eq!(rep.elites.len(), 2);

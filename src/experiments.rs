@@ -229,7 +229,7 @@ fn dynamics_fit(config: &Config, args: &ExperimentArgs, device: Device) -> Resul
         let (s, a, r, s2) = (s.to_device(device), a.to_device(device), r.to_device(device), s2.to_device(device));
         let mut model = GaussianEnsemble::new(task.obs_dim() as i64, task.act_dim() as i64, &cfg.dynamics, device)?;
         let t1 = Instant::now();
-        let rep = model.fit(&s, &a, &s2, Some(&r).filter(|_| model.predict_reward), &cfg.dynamics, &mut rng)?;
+        let rep = model.fit(&s, &a, &s2, Some(&r).filter(|_| model.predict_reward), &cfg.dynamics, &mut rng, Some(&mut dir.metrics()?))?;
         let fit_s = t1.elapsed().as_secs_f64();
         model.save(&dir.path.join("checkpoints").join("dynamics.safetensors"))?;
         // Open-loop rollouts on fresh trajectories: start from real s_0, feed the real actions.

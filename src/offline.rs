@@ -231,7 +231,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     if resume {
         ensemble.load(&ck.join("ensemble.safetensors"))?;
     } else {
-        let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, &dcfg, &mut rng)?;
+        let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, &dcfg, &mut rng, Some(&mut metrics))?;
         metrics.log("dynamics", &record! {"epochs" => fit.epochs, "holdout_mse_standardised" => fit.holdout_mse_standardised, "holdout_nll" => fit.holdout_nll, "elites" => fit.elites.clone(), "transitions" => data.len(), "wall_s" => start.elapsed().as_secs_f64()})?;
     }
     let mut candidates = vec![ensemble.select(&ensemble.elites())?];

@@ -615,7 +615,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
     let mut model = new_candidate(task, cfg, device)?;
     if let Some(g) = guide {
         let mut rng = crate::run::seed_everything(g.seed);
-        model.fit(&g.data.obs, &g.data.actions, &g.data.next_obs, None, &g.pretrain, &mut rng)?;
+        model.fit(&g.data.obs, &g.data.actions, &g.data.next_obs, None, &g.pretrain, &mut rng, None)?;
     }
     let model = model;
     let planner = guide.map_or(Behaviour::Uniform { per_state: cfg.planner_trajectories, min_scale: cfg.planner_min_scale }, |g| Behaviour::Planner(g.planner));

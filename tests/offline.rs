@@ -37,6 +37,10 @@ fn each_offline_algorithm_trains_on_collected_data() {
         assert_eq!(csv.lines().count(), 3, "{algo}: {csv}");
         assert!(csv.lines().next().unwrap().contains("real_return_mean"));
         assert!(run.join("export/policy.pt").exists() && run.join("dynamics.csv").exists());
+        // The ensemble fit logs every epoch as it goes (dynamics.max_epochs = 2 here).
+        let epochs = std::fs::read_to_string(run.join("dynamics_epoch.csv")).unwrap();
+        assert_eq!(epochs.lines().count(), 3, "{algo}: {epochs}");
+        assert!(epochs.lines().next().unwrap().contains("holdout_mse_median"), "{epochs}");
         let models = std::fs::read_dir(run.join("checkpoints/models")).unwrap().count();
         // The elites form one set; ReDM-o adds one generated candidate per epoch here.
         assert_eq!(models, if algo == "redm-o" { 3 } else { 1 }, "{algo}");
