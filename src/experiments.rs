@@ -32,6 +32,11 @@ pub struct ExperimentArgs {
     /// `--config FILE`: the experiment runs that file's task with it instead of the shipped
     /// `configs/<task>.toml`.
     pub config_file: Option<std::path::PathBuf>,
+    /// limited-data / mismatch: only these rows (None: the paper's table). Subset sizes (0: the
+    /// whole dataset), dataset kinds and algorithms.
+    pub sizes: Option<Vec<usize>>,
+    pub kinds: Option<Vec<crate::collect::Kind>>,
+    pub algos: Option<Vec<crate::offline::OfflineAlgo>>,
 }
 
 impl ExperimentArgs {
@@ -57,6 +62,9 @@ impl ExperimentArgs {
 pub const NAMES: &[&str] = &["sac-online", "ppo-online", "dynamics-fit", "zero-data", "ablation", "limited-data", "mismatch", "finetune"];
 
 pub fn run(name: &str, config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
+    if !matches!(name, "limited-data" | "mismatch") && (args.sizes.is_some() || args.kinds.is_some() || args.algos.is_some()) {
+        bail!("--sizes, --kinds and --algos choose rows of limited-data and mismatch, not of `{name}`");
+    }
     match name {
         "sac-online" | "ppo-online" => online(name, config, args, device),
         "dynamics-fit" => dynamics_fit(config, args, device),
@@ -628,7 +636,9 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
     } else {
         (if args.quick { vec![DataKind::Random] } else { vec![DataKind::Random, DataKind::Medium] }, vec![0], if args.quick { vec![1.0, 1.5] } else { vec![0.5, 1.0, 1.5] })
     };
-    let algos = ["redm-o", "maple", "mopo", "td3bc"];
+    let kinds = args.kinds.clone().unwrap_or(kinds);
+    let sizes = args.sizes.clone().unwrap_or(sizes);
+    let algos: Vec<&str> = args.algos.as_ref().map_or_else(|| crate::offline::OfflineAlgo::ALL.to_vec(), |a| a.clone()).into_iter().map(|a| a.name()).collect();
     let mut exp_cfg = config.clone();
     exp_cfg.run.task = tasks[0];
     exp_cfg.run.seed = args.seeds[0];
@@ -660,7 +670,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
             for &size in &sizes {
                 let path = if size > 0 { collect::subset_path(&collected.file, size) } else { collected.file.clone() };
                 let label = format!("{}-{kind}{}", task.name(), if size > 0 { format!("-{size}") } else { String::new() });
-                for algo in algos {
+                for &algo in &algos {
                     // scores[param][seed]
                     let mut curves: Vec<Vec<f64>> = Vec::new();
                     let mut scores: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];

@@ -135,6 +135,15 @@ enum Command {
         /// finetune: start from this rehearsed run instead of training one per seed.
         #[arg(long, value_name = "RUN_DIR")]
         from: Option<PathBuf>,
+        /// limited-data / mismatch: only these subset sizes (0: the whole dataset), e.g. `5000`.
+        #[arg(long, value_name = "K,K,...")]
+        sizes: Option<String>,
+        /// limited-data / mismatch: only these dataset kinds, e.g. `random`.
+        #[arg(long, value_name = "KIND,...")]
+        kinds: Option<String>,
+        /// limited-data / mismatch: only these algorithms (redm-o, maple, mopo, td3bc).
+        #[arg(long, value_name = "ALGO,...")]
+        algos: Option<String>,
     },
     /// List the tasks, their spaces and their parameters.
     Envs,
@@ -504,16 +513,34 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("run directory {}", c.run.path.display());
             Ok(())
         }
-        Command::Experiment { name, seeds, steps, eval_every, quick, from, .. } => {
-            let seeds = seeds
-                .split(',')
-                .map(|s| s.trim().parse::<u64>().map_err(|e| anyhow::anyhow!("--seeds {seeds}: `{s}` is not a seed: {e}")))
-                .collect::<Result<Vec<_>>>()?;
+        Command::Experiment { name, seeds, steps, eval_every, quick, from, sizes, kinds, algos, .. } => {
+            let seeds = list("--seeds", Some(&seeds))?.unwrap_or_default();
             // With --config the experiment runs that file's task (or --task's) with it.
-            let args = redm::experiments::ExperimentArgs { seeds, steps, eval_every, quick, task_given: task_given || config_file.is_some(), from, config_file: config_file.clone() };
+            let args = redm::experiments::ExperimentArgs {
+                seeds,
+                steps,
+                eval_every,
+                quick,
+                task_given: task_given || config_file.is_some(),
+                from,
+                config_file: config_file.clone(),
+                sizes: list("--sizes", sizes.as_ref())?,
+                kinds: list("--kinds", kinds.as_ref())?,
+                algos: list("--algos", algos.as_ref())?,
+            };
             redm::experiments::run(&name, &config, &ov, &args, device)
         }
     }
+}
+
+/// A comma-separated flag value parsed item by item; the error names the flag and the item.
+fn list<T: std::str::FromStr>(flag: &str, value: Option<&String>) -> Result<Option<Vec<T>>>
+where
+    T::Err: std::fmt::Display,
+{
+    value
+        .map(|v| v.split(',').map(|s| s.trim().parse::<T>().map_err(|e| anyhow::anyhow!("{flag} {v}: `{s}`: {e}"))).collect::<Result<Vec<T>>>())
+        .transpose()
 }
 
 /// The `redm envs` table (written in one go: `redm envs | head` must not panic on a closed pipe).

@@ -47,6 +47,8 @@ pub enum OfflineAlgo {
 }
 
 impl OfflineAlgo {
+    pub const ALL: [OfflineAlgo; 4] = [OfflineAlgo::RedmO, OfflineAlgo::Maple, OfflineAlgo::Mopo, OfflineAlgo::Td3bc];
+
     pub fn name(self) -> &'static str {
         match self {
             OfflineAlgo::RedmO => "redm-o",
@@ -54,6 +56,16 @@ impl OfflineAlgo {
             OfflineAlgo::Mopo => "mopo",
             OfflineAlgo::Td3bc => "td3bc",
         }
+    }
+}
+
+impl std::str::FromStr for OfflineAlgo {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<OfflineAlgo> {
+        OfflineAlgo::ALL.into_iter().find(|a| a.name() == s.trim().to_ascii_lowercase()).ok_or_else(|| {
+            let names: Vec<_> = OfflineAlgo::ALL.iter().map(|a| a.name()).collect();
+            anyhow::anyhow!("unknown offline algorithm `{s}`; expected one of {}", names.join(", "))
+        })
     }
 }
 

@@ -91,6 +91,14 @@ fn quick_limited_data_experiment_writes_its_table() {
         assert!(csv.contains(&format!(",{algo},")), "{algo} missing: {csv}");
     }
     assert!(exp.join("summary.md").exists() && exp.join("plots/curve_hopper-random-200.png").exists());
+    // Rows can be chosen: one size and two algorithms make a two-row table.
+    let o = redm(&["experiment", "limited-data", "--task", "hopper", "--quick", "--quiet", "--sizes", "300", "--algos", "td3bc,mopo", "--set", "run.runs_dir=rows"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let exp = std::fs::read_dir(d.path().join("rows/hopper/experiment-limited-data")).unwrap().next().unwrap().unwrap().path();
+    let csv = std::fs::read_to_string(exp.join("limited_data.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    assert!(rows[0].starts_with("hopper,random,300,td3bc,") && rows[1].starts_with("hopper,random,300,mopo,"), "{csv}");
 }
 
 /// SIGKILL in the middle of a ReDM-o run, then `--resume`: the run completes with every epoch and
