@@ -140,3 +140,27 @@ pub fn export_models(models: &mut [crate::dynamics::GaussianEnsemble], task: Tas
     });
     crate::run::write_json(&dir.join("models.json"), &json)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    /// A candidate with the angle prior (Acrobot) steps as a TorchScript module exactly as in
+    /// Rust: the rotation is traced, not frozen at the trace inputs.
+    #[test]
+    fn exported_candidate_with_the_angle_prior_steps_like_the_rust_model() {
+        let task = Task::Acrobot;
+        let cfg = crate::rehearsal::RedmConfig { kinematic_prior: true, kinematic_dt_scale: vec![0.5, 2.5], model_gain: vec![10.0], ..Default::default() };
+        let mut models = vec![crate::rehearsal::new_candidate(task, &cfg, Device::Cpu).unwrap()];
+        let dir = tempfile::tempdir().unwrap();
+        export_models(&mut models, task, dir.path()).unwrap();
+        let module = CModule::load(dir.path().join("model_000.pt")).unwrap();
+        let s = crate::rehearsal::initial_states(task, &cfg, 8, Device::Cpu);
+        let a = Tensor::rand([8, 1], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let eps = Tensor::randn([8, 6], (Kind::Float, Device::Cpu));
+        let out = tch::no_grad(|| module.forward_ts(&[&s, &a, &eps]).unwrap());
+        let want = tch::no_grad(|| task.clip_to_bounds(&models[0].step_with_noise(&s, &a, &eps).select(0, 0)));
+        assert!(bool::try_from(out.narrow(1, 0, 6).allclose(&want, 1e-5, 1e-5, false)).unwrap(), "{out} vs {want}");
+    }
+}
