@@ -345,15 +345,15 @@ impl GaussianEnsemble {
         }
         let out = h.size()[h.dim() - 1] / 2;
         let mut mean = h.narrow(-1, 0, out);
-        if self.prior.is_some() || self.rotation.is_some() {
+        // `set_kinematic_prior` always sets the linear part, so a rotation never comes without it.
+        if let Some(k) = &self.prior {
             // [B, o] or [E, B, o] @ [E, o, o]ᵀ -> [E, B, o], in state units.
-            let mut fixed = self.prior.as_ref().map(|k| obs.matmul(&k.transpose(1, 2)));
+            let mut fixed = obs.matmul(&k.transpose(1, 2));
             if let Some(r) = &self.rotation {
                 let phi = obs.matmul(&r.select(1, 0).transpose(1, 2));
-                let turn = obs * (phi.cos() - 1.0) + obs.matmul(&r.select(1, 1).transpose(1, 2)) * phi.sin();
-                fixed = Some(fixed.map_or_else(|| turn.shallow_clone(), |f| f + &turn));
+                fixed = fixed + obs * (phi.cos() - 1.0) + obs.matmul(&r.select(1, 1).transpose(1, 2)) * phi.sin();
             }
-            let fixed = fixed.expect("a prior or a rotation") / self.delta_scale();
+            let fixed = fixed / self.delta_scale();
             let o = self.obs_dim;
             mean = if self.predict_reward { Tensor::cat(&[&(mean.narrow(-1, 0, o) + fixed), &mean.narrow(-1, o, 1)], -1) } else { mean + fixed };
         }
