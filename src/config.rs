@@ -180,10 +180,16 @@ impl Config {
         if !(0.0..=1.0).contains(&o.real_ratio) {
             bail!("key `offline.real_ratio`: expected a fraction in [0, 1], got {}", o.real_ratio);
         }
-        for (k, v) in [("rollout_horizon", o.rollout_horizon), ("rollout_batch", o.rollout_batch), ("model_buffer", o.model_buffer)] {
+        for (k, v) in [("rollout_horizon", o.rollout_horizon), ("rollout_batch", o.rollout_batch), ("model_buffer", o.model_buffer), ("maple_elites", o.maple_elites)] {
             if v < 1 {
                 bail!("key `offline.{k}`: expected at least 1, got {v}");
             }
+        }
+        if o.maple_elites > o.maple_members {
+            bail!("key `offline.maple_elites` = {}: expected at most `offline.maple_members` = {}", o.maple_elites, o.maple_members);
+        }
+        if o.max_penalty.is_nan() || o.max_penalty <= 0.0 {
+            bail!("key `offline.max_penalty`: expected a positive cap (inf for none), got {}", o.max_penalty);
         }
         self.collect.validate()?;
         if let Some(p) = self.run.param {

@@ -103,6 +103,17 @@ pub struct OfflineConfig {
     pub model_buffer: i64,
     /// Evaluate in the real env every this many epochs (and at the end).
     pub eval_every: usize,
+    /// MAPLE's supervised ensemble (xionghuichen/MAPLE for D4RL: 20 models, 14 elites), used by
+    /// MAPLE and by ReDM-o, which is MAPLE plus generation; MOPO keeps `[dynamics]`'s
+    /// OfflineRL-Kit 7 / 5.
+    pub maple_members: i64,
+    pub maple_elites: i64,
+    /// MAPLE's value clip, for MAPLE and ReDM-o: synthetic rewards clipped to [r_min − c·p_max,
+    /// r_max] of the data (c = `penalty`, p_max = `max_penalty`) and SAC targets to that range
+    /// / (1 − γ); without it a few exploding model rollouts drive Q far past any real return.
+    pub value_clip: bool,
+    /// MAPLE's `penalty_clip`: the uncertainty u(s, a) is capped at this before scaling by `penalty`.
+    pub max_penalty: f64,
 }
 
 impl Default for OfflineConfig {
@@ -125,6 +136,10 @@ impl Default for OfflineConfig {
             planner_noise: 0.1,
             model_buffer: 500_000,
             eval_every: 10,
+            maple_members: 20,
+            maple_elites: 14,
+            value_clip: true,
+            max_penalty: 20.0,
         }
     }
 }
@@ -178,6 +193,13 @@ fn save_checkpoint(dir: &Path, ensemble: &GaussianEnsemble, candidates: &[Gaussi
     }
     sac.save(&ck.join("policy.safetensors"))?;
     crate::checkpoint::write_atomic(&ck.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())
+}
+
+/// MAPLE's range of synthetic rewards: [min r − penalty · max_penalty, max r] over the data.
+fn reward_clip(rewards: &Tensor, cfg: &OfflineConfig) -> (f64, f64) {
+    let lo = f64::try_from(rewards.min()).unwrap_or(f64::NEG_INFINITY);
+    let hi = f64::try_from(rewards.max()).unwrap_or(f64::INFINITY);
+    (lo - cfg.penalty * cfg.max_penalty, hi)
 }
 
 /// Epochs among 1..=`epochs` that start with a new generated candidate (ReDM-o).
@@ -236,9 +258,14 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     let start = Instant::now();
     let mut rng = crate::run::seed_everything(config.run.seed);
 
-    // Supervised ensemble (dynamics only: rewards are the task's).
+    // Supervised ensemble (dynamics only: rewards are the task's), MAPLE's size for the
+    // context-policy algorithms.
+    let maple = cfg.algo != OfflineAlgo::Mopo;
     let mut dcfg = config.dynamics.clone();
     dcfg.predict_reward = false;
+    if maple {
+        (dcfg.members, dcfg.elites) = (cfg.maple_members, cfg.maple_elites);
+    }
     let mut ensemble = GaussianEnsemble::new(o, a, &dcfg, device)?;
     if resume {
         ensemble.load(&ck.join("ensemble.safetensors"))?;
@@ -262,7 +289,9 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     if resume {
         sac.load(&ck.join("policy.safetensors"))?;
     }
-    let penalty = Penalty { ensemble: &ensemble, coef: cfg.penalty };
+    let clip = (maple && cfg.value_clip).then(|| reward_clip(&t.rewards, cfg));
+    sac.target_clip = clip.map(|(lo, hi)| (lo / (1.0 - config.sac.gamma), hi / (1.0 - config.sac.gamma)));
+    let penalty = Penalty { ensemble: &ensemble, coef: cfg.penalty, max: if maple { cfg.max_penalty } else { f64::INFINITY }, clip };
     let planner = match cfg.algo {
         OfflineAlgo::RedmO if resume => {
             let mut p = Td3Bc::new(o, a, task.action_bound(), &config.td3bc, device)?;

@@ -718,21 +718,33 @@ pub fn starts_for(task: Task, cfg: &RedmConfig, members: i64, n: i64, device: De
 }
 
 /// MOPO's uncertainty penalty (Yu et al. 2020), used by MOPO, MAPLE and ReDM-o: synthetic rewards
-/// become r - `coef` · max_i ||σ_i(s, a)||₂ over the members of a supervised ensemble.
+/// become r - `coef` · min(max_i ||σ_i(s, a)||₂, `max`) over the members of a supervised ensemble,
+/// then clipped to `clip` (MAPLE's reward clip; MOPO has neither cap nor clip).
 pub struct Penalty<'a> {
     pub ensemble: &'a GaussianEnsemble,
     pub coef: f64,
+    pub max: f64,
+    pub clip: Option<(f64, f64)>,
 }
 
 impl Penalty<'_> {
-    /// u(s, a) for rows `s` [B, o], `a` [B, a]: [B].
+    /// u(s, a) for rows `s` [B, o], `a` [B, a]: [B], capped at `max`.
     pub fn uncertainty(&self, s: &Tensor, a: &Tensor) -> Tensor {
         tch::no_grad(|| {
             let (_, logvar) = self.ensemble.forward(s, a);
             let o = self.ensemble.obs_dim;
             let std = (logvar.narrow(-1, 0, o) * 0.5).exp() * self.ensemble.delta_scale();
-            std.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().amax(&[0i64][..], false)
+            std.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().amax(&[0i64][..], false).clamp_max(self.max)
         })
+    }
+
+    /// Penalised rewards of rows `s`, `a` with task rewards `r` (all [B, ·] / [B]).
+    pub fn apply(&self, r: &Tensor, s: &Tensor, a: &Tensor) -> Tensor {
+        let r = r - self.uncertainty(s, a) * self.coef;
+        match self.clip {
+            Some((lo, hi)) => r.clamp(lo, hi),
+            None => r,
+        }
     }
 }
 
@@ -750,8 +762,7 @@ pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, cand
     let (obs, act, next, mut rew, term, alive) = (bt(&r.obs), bt(&r.act), bt(&r.next_obs), bt(&r.reward), bt(&r.terminal).to_kind(Kind::Float), bt(&r.alive));
     if let Some(p) = penalty {
         let (b, h) = (m * per_model, horizon);
-        let u = p.uncertainty(&obs.view([b * h, -1]), &act.view([b * h, -1])).view([b, h]);
-        rew = rew - u * p.coef;
+        rew = p.apply(&rew.view([b * h]), &obs.view([b * h, -1]), &act.view([b * h, -1])).view([b, h]);
     }
     let lengths: Vec<i64> = Vec::try_from(alive.sum_dim_intlist(1, false, Kind::Int64)).unwrap_or_default();
     for (i, &len) in lengths.iter().enumerate() {
@@ -1065,6 +1076,25 @@ mod tests {
             assert!(!bool::try_from(task.terminal(&s).any()).unwrap(), "{task}");
             assert!(bool::try_from(task.clip_to_bounds(&s).eq_tensor(&s).all()).unwrap(), "{task}");
         }
+    }
+
+    /// r − c·min(u, max), then MAPLE's clip: checked against the uncapped uncertainty by hand.
+    #[test]
+    fn penalty_caps_the_uncertainty_and_clips_the_reward() {
+        tch::manual_seed(5);
+        let m = new_candidate(Task::Hopper, &RedmConfig::default(), Device::Cpu).unwrap();
+        let (s, a) = (Tensor::randn([32, 11], (Kind::Float, Device::Cpu)), Tensor::rand([32, 3], (Kind::Float, Device::Cpu)));
+        let r = Tensor::randn([32], (Kind::Float, Device::Cpu)) * 3.0;
+        let free = Penalty { ensemble: &m, coef: 0.5, max: f64::INFINITY, clip: None };
+        let u = free.uncertainty(&s, &a);
+        let cap = f64::try_from(u.median()).unwrap();
+        assert!(f64::try_from(u.min()).unwrap() < cap, "the cap must bind on some rows only");
+        let capped = Penalty { max: cap, ..free };
+        assert!(bool::try_from(capped.uncertainty(&s, &a).allclose(&u.clamp_max(cap), 1e-6, 1e-6, false)).unwrap());
+        assert!(bool::try_from(free.apply(&r, &s, &a).allclose(&(&r - &u * 0.5), 1e-6, 1e-6, false)).unwrap());
+        let clipped = Penalty { clip: Some((-1.0, 0.5)), ..capped };
+        let want = (&r - u.clamp_max(cap) * 0.5).clamp(-1.0, 0.5);
+        assert!(bool::try_from(clipped.apply(&r, &s, &a).allclose(&want, 1e-6, 1e-6, false)).unwrap());
     }
 
     #[test]

@@ -41,6 +41,10 @@ fn each_offline_algorithm_trains_on_collected_data() {
         let epochs = std::fs::read_to_string(run.join("dynamics_epoch.csv")).unwrap();
         assert_eq!(epochs.lines().count(), 3, "{algo}: {epochs}");
         assert!(epochs.lines().next().unwrap().contains("holdout_mse_median"), "{epochs}");
+        // MAPLE's 20 / 14 ensemble for the context-policy algorithms, OfflineRL-Kit's 7 / 5 for MOPO.
+        let jsonl = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        let fit: serde_json::Value = serde_json::from_str(jsonl.lines().find(|l| l.contains("\"stream\":\"dynamics\"")).unwrap()).unwrap();
+        assert_eq!(fit["elites"].as_array().unwrap().len(), if algo == "mopo" { 5 } else { 14 }, "{algo}: {fit}");
         let models = std::fs::read_dir(run.join("checkpoints/models")).unwrap().count();
         // The elites form one set; ReDM-o adds one generated candidate per epoch here.
         assert_eq!(models, if algo == "redm-o" { 3 } else { 1 }, "{algo}");
@@ -69,6 +73,11 @@ fn each_offline_algorithm_trains_on_collected_data() {
     assert_eq!(replay["result"]["mean"], report["final_eval_mean"], "{replay} vs {report}");
     let o = redm(&["export", run.to_str().unwrap()], d.path());
     assert!(!o.status.success() && text(&o).contains("TD3+BC"), "{}", text(&o));
+    // More elites than members is refused with both keys named.
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--dataset", "ip.hdf5", "--algo", "maple", "--set", "offline.maple_elites=21"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(!o.status.success() && text(&o).contains("offline.maple_elites") && text(&o).contains("offline.maple_members"), "{}", text(&o));
     // Data of another task is refused with the file and the dimensions named.
     let mut args = vec!["train", "--task", "mountain-car", "--dataset", "ip.hdf5"];
     args.extend(TINY);

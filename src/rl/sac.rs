@@ -94,6 +94,9 @@ pub struct Sac {
     pub encoder_cfg: Option<EncoderConfig>,
     pub context_len: i64,
     pub updates: u64,
+    /// Bounds of the soft TD target (MAPLE's Q-target clip, set by the offline trainer); None:
+    /// unclipped, as in CleanRL.
+    pub target_clip: Option<(f64, f64)>,
 }
 
 impl Sac {
@@ -133,6 +136,7 @@ impl Sac {
             encoder_cfg: encoder.cloned(),
             context_len: encoder.map(|e| e.context_len).unwrap_or(0),
             updates: 0,
+            target_clip: None,
         })
     }
 
@@ -185,7 +189,11 @@ impl Sac {
             let next = self.actor.sample(&Self::input(&b.next_obs, z_next.as_ref()));
             let (q1, q2) = self.target.forward(&Self::input(&b.next_obs, z_next_t.as_ref()), &next.action);
             let soft = q1.minimum(&q2) - &alpha * &next.log_prob;
-            &b.rew + (1.0 - &b.terminated) * self.cfg.gamma * soft
+            let y: Tensor = &b.rew + (1.0 - &b.terminated) * self.cfg.gamma * soft;
+            match self.target_clip {
+                Some((lo, hi)) => y.clamp(lo, hi),
+                None => y,
+            }
         });
         let z = ctx.and_then(|c| self.encoder.as_ref().map(|e| e.forward(&c.window, &c.valid)));
         let x = Self::input(&b.obs, z.as_ref());
@@ -411,6 +419,28 @@ mod tests {
             let act: Vec<f32> = Vec::try_from(sac.act(&batch.obs, Some((&c.window, &c.valid)), true).view([-1])).unwrap();
             let reward: f64 = idx.iter().zip(&act).map(|(&i, &a)| signs[(i / t) as usize] * a as f64).sum::<f64>() / idx.len() as f64;
             assert!(reward > 0.6, "{kind:?}: mean reward {reward} of the context policy (0 without context)");
+        }
+    }
+
+    /// Every transition terminal with reward 10: the critic's fixed point is 10, but with the
+    /// target clipped to [0, 1] (MAPLE's Q-target clip) it must settle at the bound instead.
+    #[test]
+    fn clipped_targets_bound_the_critic() {
+        for (clip, lo, hi) in [(None, 9.0, 11.0), (Some((0.0, 1.0)), 0.8, 1.1)] {
+            tch::manual_seed(2);
+            let cfg = SacConfig { hidden: vec![32, 32], batch_size: 128, q_lr: 3e-3, ..Default::default() };
+            let mut sac = Sac::new(3, 1, 1.0, &cfg, None, Device::Cpu).unwrap();
+            sac.target_clip = clip;
+            let n = 1024;
+            let mut b = ReplayBuffer::new(n, 3, 1, Device::Cpu);
+            let o = Tensor::randn([n, 3], (Kind::Float, Device::Cpu));
+            let a = Tensor::rand([n, 1], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+            b.push(&o, &a, &Tensor::full([n], 10.0, (Kind::Float, Device::Cpu)), &o, &Tensor::ones([n], (Kind::Float, Device::Cpu)), true);
+            let mut q = 0.0;
+            for _ in 0..600 {
+                q = sac.update(&b).q_mean;
+            }
+            assert!(q > lo && q < hi, "clip {clip:?}: mean Q {q}");
         }
     }
 
