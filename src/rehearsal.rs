@@ -749,13 +749,15 @@ impl Penalty<'_> {
 }
 
 /// Rolls out the meta-policy for `horizon` steps from `starts` ([n, o]) in `candidates`
-/// (trajectories spread evenly over them) and stores each one's steps before termination as an
-/// episode in `buffer`, rewards penalised by `penalty` if given. Returns the mean undiscounted
-/// (unpenalised) return in each candidate.
+/// (trajectories spread evenly over them, at least one each: with fewer starts than candidates
+/// the starts are reused in turn) and stores each one's steps before termination as an episode in
+/// `buffer`, rewards penalised by `penalty` if given. Returns the mean undiscounted (unpenalised)
+/// return in each candidate.
 pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, starts: &Tensor, horizon: i64, penalty: Option<&Penalty>) -> Vec<f64> {
     let m = candidates.members;
-    let per_model = starts.size()[0] / m;
-    let starts = starts.narrow(0, 0, m * per_model);
+    let n = starts.size()[0];
+    let per_model = (n / m).max(1);
+    let starts = starts.index_select(0, &Tensor::arange(m * per_model, (Kind::Int64, starts.device())).remainder(n));
     let r = rollout(candidates, per_model, Behaviour::Policy(sac), task, horizon, &starts, None);
     // [B, H, ·] per trajectory.
     let bt = |v: &Vec<Tensor>| Tensor::stack(v, 1);
@@ -1215,6 +1217,24 @@ mod tests {
         let (here, _) = set.forward(&s, &a);
         assert!(bool::try_from(here.narrow(0, 0, 2).allclose(&plain.forward(&s, &a).0, 1e-6, 1e-6, false)).unwrap());
         assert!(bool::try_from(here.narrow(0, 2, 2).allclose(&plain.forward(&s, &(-&a)).0, 1e-5, 1e-5, false)).unwrap());
+    }
+
+    /// Fewer starts than candidates (MAPLE's 14 elites plus generated ones against a small
+    /// rollout batch): every candidate still gets a trajectory, the starts reused in turn.
+    #[test]
+    fn every_candidate_is_rolled_out_even_with_fewer_starts() {
+        let task = Task::InvertedPendulum;
+        let cfg = RedmConfig { model_gain: vec![20.0], ..RedmConfig::default() };
+        let models: Vec<GaussianEnsemble> = (0..5).map(|_| new_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
+        let set = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap();
+        let config = Config::shipped(task, &[]).unwrap();
+        let sac = new_policy(&config, Device::Cpu).unwrap();
+        let mut buf = ReplayBuffer::new(1000, 4, 1, Device::Cpu);
+        let starts = Tensor::randn([3, 4], (Kind::Float, Device::Cpu)) * 0.01;
+        let returns = add_model_rollouts(task, &sac, &mut buf, &set, &starts, 2, None);
+        assert_eq!(returns.len(), 5);
+        assert!(returns.iter().all(|r| r.is_finite()), "{returns:?}");
+        assert!(buf.len() >= 5, "one trajectory per candidate, got {} transitions", buf.len());
     }
 
     #[test]
