@@ -231,7 +231,12 @@ impl Config {
 
 /// FNV-1a hash of `text` as 16 hex digits (stable across runs and platforms).
 pub fn fnv1a(text: &str) -> String {
-    let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    fnv1a_bytes(text.as_bytes())
+}
+
+/// FNV-1a hash of `bytes` as 16 hex digits.
+pub fn fnv1a_bytes(bytes: &[u8]) -> String {
+    let h = bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
     format!("{h:016x}")
 }
 

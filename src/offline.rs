@@ -17,7 +17,7 @@
 
 use crate::config::Config;
 use crate::datasets::{self, OfflineData, OfflineTensors};
-use crate::dynamics::GaussianEnsemble;
+use crate::dynamics::{DynamicsConfig, GaussianEnsemble};
 use crate::eval::{evaluate, ContextActor};
 use crate::gym::GymEnv;
 use crate::record;
@@ -25,10 +25,11 @@ use crate::rehearsal::{self, OfflineGuide, Penalty, TrainState};
 use crate::rl::buffer::{Batch, ReplayBuffer};
 use crate::rl::sac::Sac;
 use crate::rl::td3bc::Td3Bc;
-use crate::run::RunDir;
+use crate::run::{MetricsWriter, RunDir};
 use crate::tasks::Task;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use serde_json::json;
 use std::path::Path;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -114,6 +115,9 @@ pub struct OfflineConfig {
     pub value_clip: bool,
     /// MAPLE's `penalty_clip`: the uncertainty u(s, a) is capped at this before scaling by `penalty`.
     pub max_penalty: f64,
+    /// Reuse the supervised ensemble a run with the same data, ensemble config, seed, threads and
+    /// device fitted before (`<runs_dir>/<task>/ensemble-cache/`); false: always fit.
+    pub ensemble_cache: bool,
 }
 
 impl Default for OfflineConfig {
@@ -140,6 +144,7 @@ impl Default for OfflineConfig {
             maple_elites: 14,
             value_clip: true,
             max_penalty: 20.0,
+            ensemble_cache: true,
         }
     }
 }
@@ -202,6 +207,73 @@ fn reward_clip(rewards: &Tensor, cfg: &OfflineConfig) -> (f64, f64) {
     (lo - cfg.penalty * cfg.max_penalty, hi)
 }
 
+/// The supervised ensemble fitted to the data by NLL, or the one a run with the same data,
+/// ensemble config, seed, threads and device fitted before, from
+/// `<runs_dir>/<task>/ensemble-cache/` (`offline.ensemble_cache`). MAPLE and ReDM-o use the same
+/// ensemble by design (MAPLE is ReDM-o without generation), so a seed's pair fits it once: with
+/// MAPLE's 20 members the fit is a third of a run or more. Either way the run's metrics get the
+/// fit's records (`dynamics` with `"cache": "hit"` or `"miss"`, and `dynamics_epoch`). A cache
+/// entry that cannot be read is reported and fitted again.
+fn supervised_ensemble(config: &Config, dcfg: &DynamicsConfig, t: &OfflineTensors, run: &RunDir, metrics: &mut MetricsWriter, device: Device) -> Result<GaussianEnsemble> {
+    let task = config.run.task;
+    let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+    let bytes = |x: &Tensor| -> Vec<u8> { Vec::<f32>::try_from(x.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default().iter().flat_map(|v| v.to_le_bytes()).collect() };
+    let data: Vec<u8> = [&t.obs, &t.actions, &t.next_obs].into_iter().flat_map(bytes).collect();
+    let key = json!({"task": task.name(), "data": crate::config::fnv1a_bytes(&data), "transitions": t.obs.size()[0], "dynamics": dcfg, "seed": config.run.seed, "threads": config.run.threads, "device": format!("{device:?}"), "redm": env!("CARGO_PKG_VERSION")});
+    let dir = config.run.runs_dir.join(task.name()).join("ensemble-cache");
+    let hash = crate::config::fnv1a(&key.to_string());
+    let (weights, entry) = (dir.join(format!("{hash}.safetensors")), dir.join(format!("{hash}.json")));
+    let cached = |ensemble: &mut GaussianEnsemble| -> Result<Option<serde_json::Value>> {
+        let Ok(text) = std::fs::read_to_string(&entry) else { return Ok(None) };
+        let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not an ensemble-cache entry", entry.display()))?;
+        if v["key"] != key {
+            return Ok(None);
+        }
+        ensemble.load(&weights)?;
+        Ok(Some(v))
+    };
+    if config.offline.ensemble_cache {
+        let mut ensemble = GaussianEnsemble::new(o, a, dcfg, device)?;
+        match cached(&mut ensemble) {
+            Ok(Some(v)) => {
+                for rec in v["dynamics_epoch"].as_array().into_iter().flatten().filter_map(|r| r.as_object()) {
+                    metrics.log("dynamics_epoch", rec)?;
+                }
+                let mut rec = v["dynamics"].as_object().cloned().unwrap_or_default();
+                rec.insert("cache".into(), "hit".into());
+                rec.insert("cache_entry".into(), entry.display().to_string().into());
+                metrics.log("dynamics", &rec)?;
+                eprintln!("supervised ensemble from {}", entry.display());
+                return Ok(ensemble);
+            }
+            Ok(None) => {}
+            Err(e) => eprintln!("warning: {e:#}; fitting the ensemble again"),
+        }
+    }
+    let start = Instant::now();
+    let mut rng = crate::run::seed_everything(config.run.seed);
+    let mut ensemble = GaussianEnsemble::new(o, a, dcfg, device)?;
+    let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, dcfg, &mut rng, Some(&mut *metrics))?;
+    let mut rec = record! {"epochs" => fit.epochs, "holdout_mse_standardised" => fit.holdout_mse_standardised, "holdout_nll" => fit.holdout_nll, "elites" => fit.elites.clone(), "transitions" => t.obs.size()[0], "wall_s" => start.elapsed().as_secs_f64()};
+    if config.offline.ensemble_cache {
+        let epochs: Vec<serde_json::Value> = std::fs::read_to_string(run.path.join("metrics.jsonl"))?
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|v| v["stream"] == "dynamics_epoch")
+            .map(|mut v| {
+                v.as_object_mut().map(|m| m.remove("stream"));
+                v
+            })
+            .collect();
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        ensemble.save(&weights)?;
+        crate::run::write_json(&entry, &json!({"key": key, "dynamics": rec, "dynamics_epoch": epochs, "fitted_in": run.path}))?;
+    }
+    rec.insert("cache".into(), if config.offline.ensemble_cache { "miss" } else { "off" }.into());
+    metrics.log("dynamics", &rec)?;
+    Ok(ensemble)
+}
+
 /// Epochs among 1..=`epochs` that start with a new generated candidate (ReDM-o).
 fn generation_epochs(cfg: &OfflineConfig, epochs: usize) -> usize {
     if cfg.algo != OfflineAlgo::RedmO || epochs == 0 {
@@ -256,7 +328,6 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     let done = state.iterations;
     let mut metrics = run.metrics()?;
     let start = Instant::now();
-    let mut rng = crate::run::seed_everything(config.run.seed);
 
     // Supervised ensemble (dynamics only: rewards are the task's), MAPLE's size for the
     // context-policy algorithms.
@@ -266,13 +337,17 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     if maple {
         (dcfg.members, dcfg.elites) = (cfg.maple_members, cfg.maple_elites);
     }
-    let mut ensemble = GaussianEnsemble::new(o, a, &dcfg, device)?;
-    if resume {
-        ensemble.load(&ck.join("ensemble.safetensors"))?;
+    let ensemble = if resume {
+        crate::run::seed_everything(config.run.seed);
+        let mut e = GaussianEnsemble::new(o, a, &dcfg, device)?;
+        e.load(&ck.join("ensemble.safetensors"))?;
+        e
     } else {
-        let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, &dcfg, &mut rng, Some(&mut metrics))?;
-        metrics.log("dynamics", &record! {"epochs" => fit.epochs, "holdout_mse_standardised" => fit.holdout_mse_standardised, "holdout_nll" => fit.holdout_nll, "elites" => fit.elites.clone(), "transitions" => data.len(), "wall_s" => start.elapsed().as_secs_f64()})?;
-    }
+        supervised_ensemble(config, &dcfg, &t, &run, &mut metrics, device)?
+    };
+    // What follows must not depend on whether the ensemble was fitted, loaded from the cache or
+    // restored.
+    tch::manual_seed(config.run.seed as i64 * 1_000_003 - 2);
     let mut candidates = vec![ensemble.select(&ensemble.elites())?];
     // Generated candidates share the supervised models' architecture: they are pre-fitted to the
     // same data and rolled out in one stacked ensemble with them.

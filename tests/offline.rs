@@ -54,6 +54,41 @@ fn each_offline_algorithm_trains_on_collected_data() {
         let o = redm(&["eval", "--policy", run.to_str().unwrap(), "--task", "inverted-pendulum", "--episodes", "1", "--quiet"], d.path());
         assert!(o.status.success(), "{algo}: {}", text(&o));
     }
+    // MAPLE reused the ensemble ReDM-o fitted (same data, seed, 20 / 14 ensemble); MOPO's 7 / 5
+    // is another entry.
+    let record = |algo: &str, root: &str| -> serde_json::Value {
+        let run = std::fs::read_dir(d.path().join(format!("{root}/inverted-pendulum/{algo}"))).unwrap().map(|e| e.unwrap().path()).max().unwrap();
+        let jsonl = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        serde_json::from_str(jsonl.lines().find(|l| l.contains("\"stream\":\"dynamics\"")).unwrap()).unwrap()
+    };
+    assert_eq!((record("redm-o", "runs")["cache"].as_str(), record("maple", "runs")["cache"].as_str(), record("mopo", "runs")["cache"].as_str()), (Some("miss"), Some("hit"), Some("miss")));
+    // ... and that changed nothing: MAPLE fitting its own ensemble trains the same policy.
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--dataset", "ip.hdf5", "--algo", "maple", "--set", "offline.ensemble_cache=false", "--set", "run.runs_dir=fitted"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(record("maple", "fitted")["cache"], "off");
+    let epochs = |root: &str| -> Vec<String> {
+        let run = std::fs::read_dir(d.path().join(format!("{root}/inverted-pendulum/maple"))).unwrap().map(|e| e.unwrap().path()).max().unwrap();
+        let csv = std::fs::read_to_string(run.join("epoch.csv")).unwrap();
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let keep: Vec<usize> = (0..header.len()).filter(|&i| !matches!(header[i], "wall_s" | "peak_rss_mib")).collect();
+        csv.lines().map(|l| keep.iter().map(|&i| l.split(',').nth(i).unwrap_or("").to_string()).collect::<Vec<_>>().join(",")).collect()
+    };
+    assert_eq!(epochs("runs"), epochs("fitted"));
+    // A damaged entry is reported and fitted again.
+    let cache = d.path().join("runs/inverted-pendulum/ensemble-cache");
+    for e in std::fs::read_dir(&cache).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "safetensors") {
+            std::fs::write(&p, b"not a safetensors file").unwrap();
+        }
+    }
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--dataset", "ip.hdf5", "--algo", "maple"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(o.status.success() && text(&o).contains("ensemble-cache") && text(&o).contains("fitting the ensemble again"), "{}", text(&o));
+    assert_eq!(record("maple", "runs")["cache"], "miss");
     // TD3+BC through the same entry: evaluated every epoch, and `redm eval` of its directory
     // replays the last evaluation exactly (same episodes: seed + 10000).
     let mut args = vec!["train", "--task", "inverted-pendulum", "--dataset", "ip.hdf5", "--algo", "td3bc"];
