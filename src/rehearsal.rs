@@ -751,9 +751,8 @@ impl Penalty<'_> {
 /// Rolls out the meta-policy for `horizon` steps from `starts` ([n, o]) in `candidates`
 /// (trajectories spread evenly over them, at least one each: with fewer starts than candidates
 /// the starts are reused in turn) and stores each one's steps before termination as an episode in
-/// `buffer`, rewards penalised by `penalty` if given. Returns the mean undiscounted (unpenalised)
-/// return in each candidate.
-pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, starts: &Tensor, horizon: i64, penalty: Option<&Penalty>) -> Vec<f64> {
+/// `buffer`, rewards penalised by `penalty` if given.
+pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, starts: &Tensor, horizon: i64, penalty: Option<&Penalty>) -> CandidateReturns {
     let m = candidates.members;
     let n = starts.size()[0];
     let per_model = (n / m).max(1);
@@ -775,8 +774,16 @@ pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, cand
         let cut = |t: &Tensor| t.get(i).narrow(0, 0, len);
         buffer.push(&cut(&obs), &cut(&act), &cut(&rew), &cut(&next), &cut(&term), true);
     }
-    let returns = r.returns().view([m, per_model]).mean_dim(1, false, Kind::Float);
-    Vec::try_from(returns.to_kind(Kind::Double)).unwrap_or_default()
+    let per_candidate = |x: Tensor| Vec::<f64>::try_from(x.view([m, per_model]).mean_dim(1, false, Kind::Float).to_kind(Kind::Double)).unwrap_or_default();
+    CandidateReturns { task: per_candidate(r.returns()), trained: per_candidate((rew * alive).sum_dim_intlist(1, false, Kind::Float)) }
+}
+
+/// Mean undiscounted return per candidate of the rollouts [`add_model_rollouts`] stored.
+pub struct CandidateReturns {
+    /// With the task's reward.
+    pub task: Vec<f64>,
+    /// With the reward SAC trains on: penalised and clipped where a [`Penalty`] is given.
+    pub trained: Vec<f64>,
 }
 
 /// Algorithm 3: context-SAC on rollouts in the candidate set, trajectories spread evenly over
@@ -786,7 +793,7 @@ pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut
     let mut stats = PolicyStats::default();
     for _ in 0..cfg.e_policy {
         let starts = starts_for(task, cfg, candidates.members, cfg.policy_rollouts, device);
-        stats.return_per_model = add_model_rollouts(task, sac, buffer, candidates, &starts, cfg.horizon, None);
+        stats.return_per_model = add_model_rollouts(task, sac, buffer, candidates, &starts, cfg.horizon, None).task;
         for _ in 0..cfg.sac_updates_per_epoch {
             let st = sac.update(buffer);
             stats.critic_loss = st.critic_loss;
@@ -1232,9 +1239,20 @@ mod tests {
         let mut buf = ReplayBuffer::new(1000, 4, 1, Device::Cpu);
         let starts = Tensor::randn([3, 4], (Kind::Float, Device::Cpu)) * 0.01;
         let returns = add_model_rollouts(task, &sac, &mut buf, &set, &starts, 2, None);
-        assert_eq!(returns.len(), 5);
-        assert!(returns.iter().all(|r| r.is_finite()), "{returns:?}");
+        assert_eq!(returns.task.len(), 5);
+        assert!(returns.task.iter().all(|r| r.is_finite()), "{:?}", returns.task);
         assert!(buf.len() >= 5, "one trajectory per candidate, got {} transitions", buf.len());
+        // One trajectory per candidate: the stored rewards sum to the trained returns, which are
+        // the task's returns less the penalty on the stored (s, a).
+        assert_eq!(returns.trained, returns.task);
+        let mut buf = ReplayBuffer::new(1000, 4, 1, Device::Cpu);
+        let penalty = Penalty { ensemble: &set, coef: 0.5, max: f64::INFINITY, clip: None };
+        let returns = add_model_rollouts(task, &sac, &mut buf, &set, &starts, 2, Some(&penalty));
+        let (obs, act, rew, _, _) = buf.contents();
+        let sum = |v: &[f64]| v.iter().sum::<f64>();
+        assert!((sum(&returns.trained) - f64::try_from(rew.sum(Kind::Double)).unwrap()).abs() < 1e-4, "{:?} vs {rew:?}", returns.trained);
+        let u = f64::try_from(penalty.uncertainty(&obs, &act).sum(Kind::Double)).unwrap();
+        assert!(u > 0.0 && (sum(&returns.task) - 0.5 * u - sum(&returns.trained)).abs() < 1e-4, "{:?} {:?} {u}", returns.task, returns.trained);
     }
 
     #[test]
