@@ -154,7 +154,7 @@ fn killed_offline_run_resumes_with_its_history() {
     assert!(o.status.success(), "{}", text(&o));
     let mut args = vec!["train", "--task", "inverted-pendulum", "--dataset", "ip.hdf5", "--algo", "redm-o"];
     args.extend(TINY);
-    args.extend(["--set", "offline.epochs=12", "--set", "offline.generation_interval=2"]);
+    args.extend(["--set", "offline.epochs=12", "--set", "offline.generation_interval=2", "--set", "offline.eval_every=5"]);
     let mut child = Command::new(env!("CARGO_BIN_EXE_redm")).args(&args).current_dir(d.path()).spawn().unwrap();
     let run = common::wait_for_checkpoint(&d.path().join("runs/inverted-pendulum/redm-o"), 2, 5);
     assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be killed");
@@ -170,6 +170,11 @@ fn killed_offline_run_resumes_with_its_history() {
     let column = |file: &str| -> Vec<String> { std::fs::read_to_string(run.join(file)).unwrap().lines().skip(1).map(|l| l.split(',').next().unwrap().to_string()).collect() };
     assert_eq!(column("epoch.csv"), (1..=12).map(|e| e.to_string()).collect::<Vec<_>>());
     assert_eq!(column("generation.csv"), ["1", "3", "5", "7", "9", "11"]);
+    // epoch.csv has the evaluation columns though epoch 1 is not evaluated: filled at 5, 10, 12.
+    let csv = std::fs::read_to_string(run.join("epoch.csv")).unwrap();
+    let at = csv.lines().next().unwrap().split(',').position(|c| c == "real_return_mean").expect("real_return_mean column");
+    let evaluated: Vec<&str> = csv.lines().skip(1).filter(|l| !l.split(',').nth(at).unwrap_or("").is_empty()).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(evaluated, ["5", "10", "12"], "{csv}");
     let jsonl = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"epoch\"")).count(), 12);
     assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"dynamics\"")).count(), 1, "the ensemble is fitted once");
