@@ -340,20 +340,15 @@ fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episod
 fn expert_return(spec: &OnlineSpec, config: &Config, exp: &RunDir) -> Result<f64> {
     let param = spec.param.unwrap_or(spec.task.param().default);
     let key = json!({"sac": config.sac, "task": spec.task.name(), "param": param, "steps": spec.total_steps, "episodes": spec.eval_episodes, "seed": spec.seed, "redm": env!("CARGO_PKG_VERSION")});
-    let dir = config.run.runs_dir.join(spec.task.name()).join("expert-cache");
-    let file = dir.join(format!("{param}_s{}_{}.json", spec.seed, crate::config::fnv1a(&key.to_string())));
-    if let Ok(text) = std::fs::read_to_string(&file) {
-        let cached: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not an expert-cache entry (delete it to retrain)", file.display()))?;
-        if cached["key"] == key {
-            if let Some(r) = cached["final_eval_mean"].as_f64() {
-                eprintln!("expert {} {param}: {r:.1} from {}", spec.task, file.display());
-                return Ok(r);
-            }
-        }
+    let (file, cached) = run::cache_entry(&config.run.runs_dir, spec.task.name(), "expert", &format!("{param}_s{}_", spec.seed), &key);
+    if let Some(r) = cached.context("delete it to retrain")?.and_then(|c| c["final_eval_mean"].as_f64()) {
+        eprintln!("expert {} {param}: {r:.1} from {}", spec.task, file.display());
+        return Ok(r);
     }
     let edir = exp.child(&format!("{}/expert_{param}", spec.task.name()))?;
     let report = sac::train_online(spec, &config.sac, &edir)?.1;
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let dir = file.parent().expect("a cache entry has a folder");
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     write_json(&file, &json!({"key": key, "final_eval_mean": report.final_eval_mean, "trained_in": edir.path}))?;
     Ok(report.final_eval_mean)
 }

@@ -220,21 +220,11 @@ fn supervised_ensemble(config: &Config, dcfg: &DynamicsConfig, t: &OfflineTensor
     let bytes = |x: &Tensor| -> Vec<u8> { Vec::<f32>::try_from(x.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default().iter().flat_map(|v| v.to_le_bytes()).collect() };
     let data: Vec<u8> = [&t.obs, &t.actions, &t.next_obs].into_iter().flat_map(bytes).collect();
     let key = json!({"task": task.name(), "data": crate::config::fnv1a_bytes(&data), "transitions": t.obs.size()[0], "dynamics": dcfg, "seed": config.run.seed, "threads": config.run.threads, "device": format!("{device:?}"), "redm": env!("CARGO_PKG_VERSION")});
-    let dir = config.run.runs_dir.join(task.name()).join("ensemble-cache");
-    let hash = crate::config::fnv1a(&key.to_string());
-    let (weights, entry) = (dir.join(format!("{hash}.safetensors")), dir.join(format!("{hash}.json")));
-    let cached = |ensemble: &mut GaussianEnsemble| -> Result<Option<serde_json::Value>> {
-        let Ok(text) = std::fs::read_to_string(&entry) else { return Ok(None) };
-        let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not an ensemble-cache entry", entry.display()))?;
-        if v["key"] != key {
-            return Ok(None);
-        }
-        ensemble.load(&weights)?;
-        Ok(Some(v))
-    };
+    let (entry, cached) = crate::run::cache_entry(&config.run.runs_dir, task.name(), "ensemble", "", &key);
+    let weights = entry.with_extension("safetensors");
     if config.offline.ensemble_cache {
         let mut ensemble = GaussianEnsemble::new(o, a, dcfg, device)?;
-        match cached(&mut ensemble) {
+        match cached.and_then(|v| v.map(|v| ensemble.load(&weights).map(|_| v)).transpose()) {
             Ok(Some(v)) => {
                 for rec in v["dynamics_epoch"].as_array().into_iter().flatten().filter_map(|r| r.as_object()) {
                     metrics.log("dynamics_epoch", rec)?;
@@ -265,7 +255,8 @@ fn supervised_ensemble(config: &Config, dcfg: &DynamicsConfig, t: &OfflineTensor
                 v
             })
             .collect();
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let dir = entry.parent().expect("a cache entry has a folder");
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         ensemble.save(&weights)?;
         crate::run::write_json(&entry, &json!({"key": key, "dynamics": rec, "dynamics_epoch": epochs, "fitted_in": run.path}))?;
     }

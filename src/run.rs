@@ -132,6 +132,18 @@ impl RunDir {
 }
 
 /// Writes `value` as pretty JSON, atomically (a kill leaves the previous file or none).
+/// An entry of the result cache `<runs_dir>/<task>/<kind>-cache/`: its JSON file
+/// `<prefix><fnv1a of key>.json`, and the entry if that file exists and was written for `key`
+/// (`{"key": key, ...}`; None: absent or another key; an error naming the file if it is not JSON).
+pub fn cache_entry(runs_dir: &Path, task: &str, kind: &str, prefix: &str, key: &Value) -> (PathBuf, Result<Option<Value>>) {
+    let file = runs_dir.join(task).join(format!("{kind}-cache")).join(format!("{prefix}{}.json", crate::config::fnv1a(&key.to_string())));
+    let entry = match std::fs::read_to_string(&file) {
+        Err(_) => Ok(None),
+        Ok(text) => serde_json::from_str::<Value>(&text).with_context(|| format!("{}: not a {kind}-cache entry", file.display())).map(|v| (v["key"] == *key).then_some(v)),
+    };
+    (file, entry)
+}
+
 pub fn write_json(path: &Path, value: &Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     crate::checkpoint::write_atomic(path, (text + "\n").as_bytes())
