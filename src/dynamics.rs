@@ -98,6 +98,8 @@ pub struct FitReport {
     pub elites: Vec<i64>,
     /// Training loss per epoch (mean over batches).
     pub train_loss: Vec<f64>,
+    /// The `dynamics_epoch` records, one per epoch, as they were logged.
+    pub epoch_records: Vec<serde_json::Map<String, serde_json::Value>>,
 }
 
 impl GaussianEnsemble {
@@ -444,7 +446,7 @@ impl GaussianEnsemble {
         let bootstrap = Tensor::randint(n_train, [e, n_train], (Kind::Int64, device));
         let mut best = vec![1e10; e as usize];
         let mut snapshot = self.snapshot();
-        let (mut since_update, mut epochs, mut train_loss) = (0, 0, Vec::new());
+        let (mut since_update, mut epochs, mut train_loss, mut epoch_records) = (0, 0, Vec::new(), Vec::new());
         let bar = crate::run::progress(cfg.max_epochs.max(1) as u64, "dynamics");
         let started = std::time::Instant::now();
         loop {
@@ -475,9 +477,11 @@ impl GaussianEnsemble {
             let holdout_mse = crate::bench::median(&new);
             bar.inc(1);
             bar.set_message(format!("train loss {:.4} holdout mse {holdout_mse:.5}", sum / batches as f64));
+            let rec = crate::record! {"epoch" => epochs, "train_loss" => sum / batches as f64, "holdout_mse_median" => holdout_mse, "members_improved" => improved.len(), "epochs_since_update" => since_update, "wall_s" => started.elapsed().as_secs_f64()};
             if let Some(w) = log.as_deref_mut() {
-                w.log("dynamics_epoch", &crate::record! {"epoch" => epochs, "train_loss" => sum / batches as f64, "holdout_mse_median" => holdout_mse, "members_improved" => improved.len(), "epochs_since_update" => since_update, "wall_s" => started.elapsed().as_secs_f64()})?;
+                w.log("dynamics_epoch", &rec)?;
             }
+            epoch_records.push(rec);
             if since_update >= cfg.max_epochs_since_update || (cfg.max_epochs > 0 && epochs >= cfg.max_epochs) {
                 break;
             }
@@ -513,6 +517,7 @@ impl GaussianEnsemble {
             holdout_nll: nll?,
             elites,
             train_loss,
+            epoch_records,
         })
     }
 

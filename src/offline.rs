@@ -246,19 +246,10 @@ fn supervised_ensemble(config: &Config, dcfg: &DynamicsConfig, t: &OfflineTensor
     let fit = ensemble.fit(&t.obs, &t.actions, &t.next_obs, None, dcfg, &mut rng, Some(&mut *metrics))?;
     let mut rec = record! {"epochs" => fit.epochs, "holdout_mse_standardised" => fit.holdout_mse_standardised, "holdout_nll" => fit.holdout_nll, "elites" => fit.elites.clone(), "transitions" => t.obs.size()[0], "wall_s" => start.elapsed().as_secs_f64()};
     if config.offline.ensemble_cache {
-        let epochs: Vec<serde_json::Value> = std::fs::read_to_string(run.path.join("metrics.jsonl"))?
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter(|v| v["stream"] == "dynamics_epoch")
-            .map(|mut v| {
-                v.as_object_mut().map(|m| m.remove("stream"));
-                v
-            })
-            .collect();
         let dir = entry.parent().expect("a cache entry has a folder");
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         ensemble.save(&weights)?;
-        crate::run::write_json(&entry, &json!({"key": key, "dynamics": rec, "dynamics_epoch": epochs, "fitted_in": run.path}))?;
+        crate::run::write_json(&entry, &json!({"key": key, "dynamics": rec, "dynamics_epoch": fit.epoch_records, "fitted_in": run.path}))?;
     }
     rec.insert("cache".into(), if config.offline.ensemble_cache { "miss" } else { "off" }.into());
     metrics.log("dynamics", &rec)?;
@@ -409,8 +400,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         metrics.log("model_returns", &record! {"epoch" => epoch, "returns" => returns.task.clone(), "trained" => returns.trained.clone()})?;
         let mut rec = record! {"epoch" => epoch, "models" => set.members, "model_return_mean" => mean(&returns.task), "model_return_trained_mean" => mean(&returns.trained), "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "alpha" => last.alpha, "wall_s" => start.elapsed().as_secs_f64(), "peak_rss_mib" => crate::run::peak_rss_mib()};
-        // Present (null) in every record, so that epoch.csv, whose columns are the first record's,
-        // has them even when epoch 1 is not evaluated.
+        // Present (null) in every record: every epoch record has the same keys, evaluated or not.
         for key in ["real_return_mean", "real_return_std", "normalized_score"] {
             rec.insert(key.into(), serde_json::Value::Null);
         }

@@ -151,8 +151,9 @@ pub fn write_json(path: &Path, value: &Value) -> Result<()> {
 
 /// Appends metric records, flushing each one so the files are readable while the run is alive:
 /// every record goes to `metrics.jsonl` with its stream name (`"stream": "eval"`), and to the
-/// stream's own CSV (`eval.csv`, `train.csv`, `episodes.csv`, ...) whose columns are those of the
-/// stream's first record (later extra keys stay in the JSONL only).
+/// stream's own CSV (`eval.csv`, `train.csv`, `episodes.csv`, ...) whose columns are the keys of
+/// the stream's records in order of first appearance: a record with a new key widens the CSV (the
+/// file is rewritten once with the new column, earlier rows left empty there).
 pub struct MetricsWriter {
     dir: PathBuf,
     jsonl: BufWriter<File>,
@@ -193,6 +194,20 @@ impl MetricsWriter {
             self.csv.insert(stream.to_string(), (w, cols));
         }
         let (w, cols) = self.csv.get_mut(stream).ok_or_else(|| anyhow!("no CSV for stream {stream}"))?;
+        let added: Vec<String> = record.keys().filter(|k| !cols.contains(k)).cloned().collect();
+        if !added.is_empty() {
+            w.flush()?;
+            let path = self.dir.join(format!("{stream}.csv"));
+            let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+            cols.extend(added.iter().cloned());
+            let pad = ",".repeat(added.len());
+            let mut wide = format!("{}\n", cols.join(","));
+            for l in text.lines().skip(1) {
+                wide += &format!("{l}{pad}\n");
+            }
+            crate::checkpoint::write_atomic(&path, wide.as_bytes())?;
+            *w = append(&path)?;
+        }
         let row: Vec<String> = cols
             .iter()
             .map(|c| match record.get(c) {
@@ -293,7 +308,8 @@ mod tests {
         let mut m = rd.metrics().unwrap();
         m.log("train", &record! {"step" => 3, "loss" => 0.125}).unwrap();
         let csv = std::fs::read_to_string(rd.path.join("train.csv")).unwrap();
-        assert_eq!(csv, "step,loss\n1,0.5\n2,0.25\n3,0.125\n");
+        // The second record's new key widened the CSV; the resumed writer keeps the wide header.
+        assert_eq!(csv, "step,loss,extra\n1,0.5,\n2,0.25,x\n3,0.125,\n");
         assert_eq!(std::fs::read_to_string(rd.path.join("eval.csv")).unwrap(), "step,return\n2,7.5\n");
         let jsonl = std::fs::read_to_string(rd.path.join("metrics.jsonl")).unwrap();
         assert_eq!(jsonl.lines().count(), 4);
