@@ -227,126 +227,16 @@ impl EnsembleLinear {
     }
 }
 
-/// A VarStore's trainable variables made views of one contiguous tensor (in name order), so that
-/// an optimiser step or a Polyak average is a few ops on one tensor instead of a few per variable:
-/// tch exposes neither PyTorch's fused nor its foreach Adam, and LibTorch's `optim::Adam` runs
-/// ~7 kernels per variable. The variables stay the VarStore's (checkpoints, modules and exports see
-/// them unchanged); only their storage moves.
-pub struct FlatParams {
-    pub flat: Tensor,
-    names: Vec<String>,
-    vars: Vec<Tensor>,
-}
-
-impl FlatParams {
-    pub fn of(vs: &nn::VarStore) -> FlatParams {
-        let mut named: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let flat = tch::no_grad(|| Tensor::cat(&named.iter().map(|(_, t)| t.detach().reshape([-1])).collect::<Vec<_>>(), 0));
-        let mut offset = 0;
-        for (_, t) in named.iter_mut() {
-            let n = t.numel() as i64;
-            // `set_data` swaps the storage of the variable itself, so every handle on it (the
-            // modules', the VarStore's) now reads and writes the flat buffer.
-            t.set_data(&flat.narrow(0, offset, n).view(t.size().as_slice()));
-            offset += n;
+/// Polyak averaging `target ← τ·source + (1-τ)·target`, in place and without autograd. The two
+/// stores must hold the same variable names.
+pub fn polyak_update(target: &nn::VarStore, source: &nn::VarStore, tau: f64) {
+    let src = source.variables();
+    tch::no_grad(|| {
+        for (name, mut t) in target.variables() {
+            let s = &src[&name];
+            let _ = t.lerp_(s, tau);
         }
-        let (names, vars) = named.into_iter().unzip();
-        FlatParams { flat, names, vars }
-    }
-
-    /// `grads` (one per variable, in order; undefined where the loss does not reach) in the flat layout.
-    fn flatten_grads(&self, grads: impl Iterator<Item = Tensor>) -> Tensor {
-        let parts: Vec<Tensor> = grads.zip(&self.vars).map(|(g, v)| if g.defined() { g.reshape([-1]) } else { v.zeros_like().reshape([-1]) }).collect();
-        Tensor::cat(&parts, 0)
-    }
-
-    /// Polyak averaging `self ← τ·source + (1-τ)·self` (a target network), in place, one op.
-    /// Panics unless both hold the same variable names and shapes.
-    pub fn polyak_from(&mut self, source: &FlatParams, tau: f64) {
-        assert!(self.names == source.names && self.flat.size() == source.flat.size(), "Polyak update between different networks");
-        tch::no_grad(|| {
-            let _ = self.flat.lerp_(&source.flat, tau);
-        });
-    }
-}
-
-/// Adam with torch.optim.Adam's defaults (β 0.9 / 0.999, ε 1e-8 unless set, no weight decay) on the flat
-/// buffer of a VarStore: the same update as LibTorch's `optim::Adam`, in ~12 ops per step
-/// whatever the number of variables. Its moments and step count are plain tensors, so a learner
-/// can checkpoint them.
-pub struct FlatAdam {
-    pub params: FlatParams,
-    pub lr: f64,
-    eps: f64,
-    exp_avg: Tensor,
-    exp_avg_sq: Tensor,
-    /// Steps taken, as a one-element Int64 tensor so that checkpoints hold it.
-    step: Tensor,
-}
-
-impl FlatAdam {
-    const BETAS: (f64, f64) = (0.9, 0.999);
-
-    pub fn new(vs: &nn::VarStore, lr: f64) -> FlatAdam {
-        let params = FlatParams::of(vs);
-        let (exp_avg, exp_avg_sq) = (params.flat.zeros_like(), params.flat.zeros_like());
-        FlatAdam { params, lr, eps: 1e-8, exp_avg, exp_avg_sq, step: Tensor::zeros([1], (Kind::Int64, tch::Device::Cpu)) }
-    }
-
-    /// `eps` other than PyTorch's 1e-8 (CleanRL's PPO uses 1e-5).
-    pub fn with_eps(mut self, eps: f64) -> FlatAdam {
-        self.eps = eps;
-        self
-    }
-
-    /// One Adam step on the gradient of `loss`.
-    pub fn backward_step(&mut self, loss: &Tensor) {
-        Self::backward_step_all(&mut [self], loss, None);
-    }
-
-    /// One step of every optimiser in `opts` on the gradient of one loss, taken in one backward
-    /// pass. With `max_norm`, the gradients are first scaled so that their global L2 norm over all
-    /// of `opts` is at most `max_norm` (`torch.nn.utils.clip_grad_norm_`, as PPO uses it); the
-    /// norm before clipping is returned (None without `max_norm`).
-    pub fn backward_step_all(opts: &mut [&mut FlatAdam], loss: &Tensor, max_norm: Option<f64>) -> Option<f64> {
-        let vars: Vec<&Tensor> = opts.iter().flat_map(|o| o.params.vars.iter()).collect();
-        let mut grads = Tensor::run_backward(&[loss], &vars, false, false).into_iter();
-        let mut flat: Vec<Tensor> = opts.iter().map(|o| o.params.flatten_grads(grads.by_ref().take(o.params.vars.len()))).collect();
-        let norm = max_norm.map(|max| {
-            let total = Tensor::stack(&flat.iter().map(|g| g.square().sum(Kind::Float)).collect::<Vec<_>>(), 0).sum(Kind::Float).sqrt();
-            let norm = f64::try_from(&total).unwrap_or(f64::NAN);
-            let scale = max / (norm + 1e-6);
-            if scale < 1.0 {
-                flat = flat.iter().map(|g| g * scale).collect();
-            }
-            norm
-        });
-        for (o, g) in opts.iter_mut().zip(&flat) {
-            o.step_on(g);
-        }
-        norm
-    }
-
-    /// The Adam update of LibTorch's `optim::Adam::step` for the flat gradient `g`.
-    fn step_on(&mut self, g: &Tensor) {
-        let step = i64::try_from(&self.step).unwrap_or(0) + 1;
-        let _ = self.step.fill_(step);
-        let (b1, b2) = Self::BETAS;
-        let bias1 = 1.0 - b1.powi(step as i32);
-        let bias2 = 1.0 - b2.powi(step as i32);
-        tch::no_grad(|| {
-            let _ = self.exp_avg.g_mul_scalar_(b1).g_add_(&(g * (1.0 - b1)));
-            let _ = self.exp_avg_sq.g_mul_scalar_(b2).g_add_(&(g * g * (1.0 - b2)));
-            let denom = self.exp_avg_sq.sqrt() / bias2.sqrt() + self.eps;
-            let _ = self.params.flat.g_sub_(&(&self.exp_avg / denom * (self.lr / bias1)));
-        });
-    }
-
-    /// The optimiser state under `prefix` (`prefix.exp_avg`, `.exp_avg_sq`, `.step`), for checkpoints.
-    pub fn state(&self, prefix: &str) -> [(String, Tensor); 3] {
-        [(format!("{prefix}.exp_avg"), self.exp_avg.shallow_clone()), (format!("{prefix}.exp_avg_sq"), self.exp_avg_sq.shallow_clone()), (format!("{prefix}.step"), self.step.shallow_clone())]
-    }
+    });
 }
 
 #[cfg(test)]
@@ -434,67 +324,12 @@ mod tests {
         let src = nn::VarStore::new(Device::Cpu);
         let mut tgt = nn::VarStore::new(Device::Cpu);
         let _a = TwinQ::new(src.root(), 3, 1, &[4]);
-        let b = TwinQ::new(tgt.root(), 3, 1, &[4]);
+        let _b = TwinQ::new(tgt.root(), 3, 1, &[4]);
         tgt.copy(&src).unwrap();
-        let (fs, mut ft) = (FlatParams::of(&src), FlatParams::of(&tgt));
         let before = tgt.variables()["q1.layers.0.weight"].copy();
         tch::no_grad(|| { let _ = src.variables()["q1.layers.0.weight"].shallow_clone().fill_(1.0); });
-        ft.polyak_from(&fs, 0.25);
+        polyak_update(&tgt, &src, 0.25);
         let expected = &before * 0.75 + 0.25;
-        // Seen through the VarStore and through the module that owns the weight.
         assert!(bool::try_from(tgt.variables()["q1.layers.0.weight"].allclose(&expected, 1e-6, 1e-6, false)).unwrap());
-        assert!(bool::try_from(b.q1.layers[0].ws.allclose(&expected, 1e-6, 1e-6, false)).unwrap());
-        // An untouched variable moved by τ towards its (equal) source: unchanged.
-        assert!(bool::try_from(tgt.variables()["q2.layers.0.weight"].allclose(&src.variables()["q2.layers.0.weight"], 1e-6, 1e-6, false)).unwrap());
     }
-
-    #[test]
-    fn flat_adam_takes_libtorch_adams_steps() {
-        use tch::nn::OptimizerConfig;
-        // Two copies of one network, one trained by LibTorch's Adam, one by FlatAdam, on the same
-        // losses: the weights must agree after a few steps (up to float rounding).
-        tch::manual_seed(3);
-        let (va, vb) = (nn::VarStore::new(Device::Cpu), nn::VarStore::new(Device::Cpu));
-        let mut vb = vb;
-        let (qa, qb) = (TwinQ::new(va.root(), 3, 2, &[16, 16]), TwinQ::new(vb.root(), 3, 2, &[16, 16]));
-        vb.copy(&va).unwrap();
-        let mut reference = nn::Adam::default().build(&va, 1e-2).unwrap();
-        let mut flat = FlatAdam::new(&vb, 1e-2);
-        let (x, a, y) = (Tensor::randn([64, 3], (Kind::Float, Device::Cpu)), Tensor::randn([64, 2], (Kind::Float, Device::Cpu)), Tensor::randn([64], (Kind::Float, Device::Cpu)));
-        let loss = |q: &TwinQ| {
-            let (q1, q2) = q.forward(&x, &a);
-            q1.mse_loss(&y, tch::Reduction::Mean) + (q2 * 2.0).mse_loss(&y, tch::Reduction::Mean)
-        };
-        let first = f64::try_from(loss(&qb)).unwrap();
-        for _ in 0..20 {
-            reference.backward_step(&loss(&qa));
-            flat.backward_step(&loss(&qb));
-        }
-        let last = f64::try_from(loss(&qb)).unwrap();
-        assert!(last < 0.9 * first, "FlatAdam did not descend: {first} -> {last}");
-        let (wa, wb) = (va.variables(), vb.variables());
-        assert_eq!(wa.len(), wb.len());
-        for (name, t) in &wa {
-            assert!(bool::try_from(t.allclose(&wb[name], 1e-5, 1e-6, false)).unwrap(), "{name}: {t} vs {}", wb[name]);
-        }
-        assert_eq!(i64::try_from(&flat.state("critic")[2].1).unwrap(), 20);
-    }
-
-    #[test]
-    fn one_backward_pass_steps_several_optimisers_with_a_global_norm_clip() {
-        // loss = (3a)²/2 + (4b)²/2 at a = b = 1: gradients 9 and 16, global norm √337.
-        let (va, vb) = (nn::VarStore::new(Device::Cpu), nn::VarStore::new(Device::Cpu));
-        let a = va.root().var("a", &[1], Init::Const(1.0));
-        let b = vb.root().var("b", &[1], Init::Const(1.0));
-        let (mut oa, mut ob) = (FlatAdam::new(&va, 0.1), FlatAdam::new(&vb, 0.1));
-        let loss = ((&a * 3.0).square() + (&b * 4.0).square()) * 0.5;
-        let norm = FlatAdam::backward_step_all(&mut [&mut oa, &mut ob], &loss, Some(1.0)).unwrap();
-        assert!((norm - 337f64.sqrt()).abs() < 1e-4, "{norm}");
-        // The first moments hold (1 - β1) × the clipped gradients: global norm 0.1 × 1.
-        let m = |o: &FlatAdam| f64::try_from(&o.exp_avg).unwrap();
-        assert!((m(&oa) - 0.1 * 9.0 / 337f64.sqrt()).abs() < 1e-6 && (m(&ob) - 0.1 * 16.0 / 337f64.sqrt()).abs() < 1e-6, "{} {}", m(&oa), m(&ob));
-        // Adam's first step moves each variable by lr against its gradient's sign.
-        assert!((f64::try_from(&a).unwrap() - 0.9).abs() < 1e-5 && (f64::try_from(&b).unwrap() - 0.9).abs() < 1e-5);
-    }
-
 }

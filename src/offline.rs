@@ -94,7 +94,10 @@ pub struct OfflineConfig {
     pub generation_interval: usize,
     /// α* of Eq. 4 (Table 3: 0.01).
     pub alpha_star: f64,
-    /// Epochs of the supervised pre-fit of each generated candidate.
+    /// Most epochs of the supervised pre-fit of each generated candidate (Algorithm 5 line 2); the
+    /// fit stops earlier by the ensemble's early-stopping rule. 200, i.e. fitted to convergence like
+    /// the supervised ensemble: with 5 epochs a HalfCheetah candidate is far from the data, Eq. 4
+    /// turns it adversarial and ReDM-o falls below MAPLE (results/limited_data, session 12).
     pub pretrain_epochs: usize,
     /// TD3+BC updates for the planner π_b.
     pub planner_steps: usize,
@@ -135,7 +138,7 @@ impl Default for OfflineConfig {
             sac_updates_per_epoch: 200,
             generation_interval: 10,
             alpha_star: 0.01,
-            pretrain_epochs: 5,
+            pretrain_epochs: 200,
             planner_steps: 20_000,
             planner_noise: 0.1,
             model_buffer: 500_000,

@@ -22,7 +22,7 @@ use crate::dynamics::{DynamicsConfig, GaussianEnsemble};
 use crate::encoder::{transition_features, ContextWindow};
 use crate::eval::{evaluate, ContextActor};
 use crate::gym::GymEnv;
-use crate::nn::{gaussian_log_prob, FlatAdam, Mlp};
+use crate::nn::{gaussian_log_prob, Mlp};
 use crate::record;
 use crate::rl::buffer::ReplayBuffer;
 use crate::rl::ppo::{self, GaussianPolicy, PpoBatch, PpoConfig};
@@ -33,7 +33,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
-use tch::nn::{self as tnn, Module};
+use tch::nn::{self as tnn, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 /// What a fresh candidate standardises its inputs by (see [`RedmConfig::model_input_scale`]).
@@ -630,8 +630,10 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
     let gcfg = &cfg.generator;
     let vvs = tnn::VarStore::new(device);
     let value: Mlp = ppo::value_net(vvs.root(), o + a + 1, &gcfg.hidden);
-    let mut mopt = FlatAdam::new(&model.vs, gcfg.lr).with_eps(1e-5);
-    let mut vopt = FlatAdam::new(&vvs, gcfg.lr).with_eps(1e-5);
+    let mut mopt = tnn::Adam { eps: 1e-5, ..Default::default() }.build(&model.vs, gcfg.lr)?;
+    let mut vopt = tnn::Adam { eps: 1e-5, ..Default::default() }.build(&vvs, gcfg.lr)?;
+    let mut params = model.vs.trainable_variables();
+    params.extend(vvs.trainable_variables());
     let (use_rc, use_re) = match cfg.ablation {
         Ablation::NoDiversity => (false, true),
         Ablation::NoEligibility => (true, false),
@@ -687,7 +689,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
         };
         let aux = || guide.map_or_else(|| Tensor::zeros([], (Kind::Float, device)), nll);
         let reg = guide.map(|g| ppo::Regulariser { pg_weight: g.alpha_star, aux: &aux });
-        let st = ppo::update_regularised(&model as &dyn GaussianPolicy, &value_fn, &mut [&mut mopt, &mut vopt], &batch, gcfg, reg.as_ref());
+        let st = ppo::update_regularised(&model as &dyn GaussianPolicy, &value_fn, &mut [&mut mopt, &mut vopt], &params, &batch, gcfg, reg.as_ref());
         if epoch + 1 == cfg.e_model {
             stats.rc_mean = rc_mean;
             stats.re_mean = re_mean;

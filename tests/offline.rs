@@ -49,6 +49,12 @@ fn each_offline_algorithm_trains_on_collected_data() {
         // The elites form one set; ReDM-o adds one generated candidate per epoch here.
         assert_eq!(models, if algo == "redm-o" { 3 } else { 1 }, "{algo}");
         assert_eq!(run.join("generation.csv").exists(), algo == "redm-o");
+        if algo == "redm-o" {
+            // Each candidate's pre-fit reports its epochs: here capped at offline.pretrain_epochs = 1.
+            let g = std::fs::read_to_string(run.join("generation.csv")).unwrap();
+            let col = g.lines().next().unwrap().split(',').position(|c| c == "pretrain_epochs").expect("pretrain_epochs column");
+            assert!(g.lines().skip(1).all(|l| l.split(',').nth(col) == Some("1")), "{g}");
+        }
         assert_eq!(run.join("planner").exists(), algo == "redm-o");
         // `redm eval` rebuilds the run's own learner (plain SAC for MOPO) from its directory.
         let o = redm(&["eval", "--policy", run.to_str().unwrap(), "--task", "inverted-pendulum", "--episodes", "1", "--quiet"], d.path());

@@ -12,7 +12,7 @@ use crate::checkpoint;
 use crate::encoder::{ContextEncoder, EncoderConfig};
 use crate::eval::{evaluate, ContextActor, EvalResult};
 use crate::gym::{Env, GymEnv, Step};
-use crate::nn::{FlatAdam, FlatParams, TanhGaussianActor, TwinQ};
+use crate::nn::{polyak_update, TanhGaussianActor, TwinQ};
 use crate::record;
 use crate::rl::buffer::{Batch, ReplayBuffer};
 use crate::rl::{log_eval, OnlineReport, OnlineSpec};
@@ -23,7 +23,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
-use tch::nn;
+use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -78,8 +78,6 @@ pub struct Sac {
     pub actor_vs: nn::VarStore,
     pub critic_vs: nn::VarStore,
     target_vs: nn::VarStore,
-    /// The target networks' variables in the critics' flat layout (one-op Polyak update).
-    target_flat: FlatParams,
     alpha_vs: nn::VarStore,
     pub actor: TanhGaussianActor,
     critic: TwinQ,
@@ -87,9 +85,9 @@ pub struct Sac {
     pub encoder: Option<ContextEncoder>,
     target_encoder: Option<ContextEncoder>,
     log_alpha: Tensor,
-    actor_opt: FlatAdam,
-    critic_opt: FlatAdam,
-    alpha_opt: FlatAdam,
+    actor_opt: nn::Optimizer,
+    critic_opt: nn::Optimizer,
+    alpha_opt: nn::Optimizer,
     target_entropy: f64,
     pub cfg: SacConfig,
     /// The encoder's architecture (None without context), for exports that rebuild it.
@@ -120,10 +118,9 @@ impl Sac {
         // CleanRL starts a tuned temperature at α = 1 (log α = 0); a fixed one is `alpha`.
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(if cfg.autotune { 0.0 } else { cfg.alpha.ln() }));
         Ok(Sac {
-            actor_opt: FlatAdam::new(&actor_vs, cfg.policy_lr),
-            critic_opt: FlatAdam::new(&critic_vs, cfg.q_lr),
-            alpha_opt: FlatAdam::new(&alpha_vs, cfg.q_lr),
-            target_flat: FlatParams::of(&target_vs),
+            actor_opt: nn::Adam::default().build(&actor_vs, cfg.policy_lr)?,
+            critic_opt: nn::Adam::default().build(&critic_vs, cfg.q_lr)?,
+            alpha_opt: nn::Adam::default().build(&alpha_vs, cfg.q_lr)?,
             actor_vs,
             critic_vs,
             target_vs,
@@ -236,7 +233,7 @@ impl Sac {
                 let _ = p.set_requires_grad(true);
             }
         }
-        self.target_flat.polyak_from(&self.critic_opt.params, self.cfg.tau);
+        polyak_update(&self.target_vs, &self.critic_vs, self.cfg.tau);
         self.updates += 1;
         stats
     }

@@ -12,7 +12,7 @@ use crate::checkpoint;
 use crate::datasets::OfflineTensors;
 use crate::eval::{evaluate, Actor};
 use crate::gym::Env;
-use crate::nn::{Activation, FlatAdam, FlatParams, LinearInit, Mlp, TwinQ};
+use crate::nn::{polyak_update, Activation, LinearInit, Mlp, TwinQ};
 use crate::record;
 use crate::rl::buffer::Batch;
 use crate::run::RunDir;
@@ -20,7 +20,7 @@ use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
-use tch::nn::{self, Module};
+use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 /// Added to the dataset's std (CORL `compute_mean_std(..., eps=1e-3)`): constant dimensions stay finite.
@@ -88,11 +88,8 @@ pub struct Td3Bc {
     actor_target: Mlp,
     critic: TwinQ,
     critic_target: TwinQ,
-    actor_opt: FlatAdam,
-    critic_opt: FlatAdam,
-    /// The targets' variables in the flat layout of their networks (one-op Polyak updates).
-    actor_target_flat: FlatParams,
-    critic_target_flat: FlatParams,
+    actor_opt: nn::Optimizer,
+    critic_opt: nn::Optimizer,
     /// State normaliser `(s - mean) / std`, [obs_dim] each (0 and 1 until fitted).
     pub obs_mean: Tensor,
     pub obs_std: Tensor,
@@ -121,11 +118,9 @@ impl Td3Bc {
         actor_target_vs.copy(&actor_vs)?;
         critic_target_vs.copy(&critic_vs)?;
         Ok(Td3Bc {
-            actor_opt: FlatAdam::new(&actor_vs, cfg.actor_lr),
+            actor_opt: nn::Adam::default().build(&actor_vs, cfg.actor_lr)?,
             // One Adam over both critics equals CORL's two (Adam is per parameter).
-            critic_opt: FlatAdam::new(&critic_vs, cfg.critic_lr),
-            actor_target_flat: FlatParams::of(&actor_target_vs),
-            critic_target_flat: FlatParams::of(&critic_target_vs),
+            critic_opt: nn::Adam::default().build(&critic_vs, cfg.critic_lr)?,
             actor_vs,
             actor_target_vs,
             critic_vs,
@@ -214,8 +209,8 @@ impl Td3Bc {
             stats.actor_loss = Some(f64::try_from(&actor_loss).unwrap_or(f64::NAN));
             stats.bc_mse = Some(f64::try_from(&bc).unwrap_or(f64::NAN));
             stats.lambda = Some(f64::try_from(&lambda).unwrap_or(f64::NAN));
-            self.critic_target_flat.polyak_from(&self.critic_opt.params, self.cfg.tau);
-            self.actor_target_flat.polyak_from(&self.actor_opt.params, self.cfg.tau);
+            polyak_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau);
+            polyak_update(&self.actor_target_vs, &self.actor_vs, self.cfg.tau);
         }
         stats
     }
