@@ -96,10 +96,15 @@ pub struct FitReport {
     /// Elite members' holdout Gaussian NLL per dimension.
     pub holdout_nll: f64,
     pub elites: Vec<i64>,
-    /// Training loss per epoch (mean over batches).
-    pub train_loss: Vec<f64>,
     /// The `dynamics_epoch` records, one per epoch, as they were logged.
     pub epoch_records: Vec<serde_json::Map<String, serde_json::Value>>,
+}
+
+impl FitReport {
+    /// Training loss per epoch (mean over batches).
+    pub fn train_loss(&self) -> Vec<f64> {
+        self.epoch_records.iter().filter_map(|r| r["train_loss"].as_f64()).collect()
+    }
 }
 
 impl GaussianEnsemble {
@@ -446,7 +451,7 @@ impl GaussianEnsemble {
         let bootstrap = Tensor::randint(n_train, [e, n_train], (Kind::Int64, device));
         let mut best = vec![1e10; e as usize];
         let mut snapshot = self.snapshot();
-        let (mut since_update, mut epochs, mut train_loss, mut epoch_records) = (0, 0, Vec::new(), Vec::new());
+        let (mut since_update, mut epochs, mut epoch_records) = (0, 0, Vec::new());
         let bar = crate::run::progress(cfg.max_epochs.max(1) as u64, "dynamics");
         let started = std::time::Instant::now();
         loop {
@@ -464,7 +469,6 @@ impl GaussianEnsemble {
                 batches += 1;
             }
             epochs += 1;
-            train_loss.push(sum / batches as f64);
             let new = self.holdout_mse(&ho_obs, &ho_act, &ho_y);
             let improved: Vec<usize> = (0..e as usize).filter(|&i| (best[i] - new[i]) / best[i] > 0.01).collect();
             for &i in &improved {
@@ -516,7 +520,6 @@ impl GaussianEnsemble {
             holdout_mse_standardised: mse_std?,
             holdout_nll: nll?,
             elites,
-            train_loss,
             epoch_records,
         })
     }
@@ -718,7 +721,8 @@ mod tests {
         let cfg = small_cfg();
         let mut m = GaussianEnsemble::new(o, a, &cfg, Device::Cpu).unwrap();
         let rep = m.fit(&s, &act, &s_next, Some(&r), &cfg, &mut rng, None).unwrap();
-        assert!(rep.train_loss.last().unwrap() < &(rep.train_loss[0] - 1.0), "{:?}", rep.train_loss);
+        let train_loss = rep.train_loss();
+        assert!(train_loss.last().unwrap() < &(train_loss[0] - 1.0), "{train_loss:?}");
         assert!(rep.holdout_mse_standardised < 0.02, "{rep:?}");
         assert_eq!(rep.elites.len(), 2);
         assert_eq!(m.elites(), { let mut e = rep.elites.clone(); e.sort(); e });

@@ -403,10 +403,6 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         metrics.log("model_returns", &record! {"epoch" => epoch, "returns" => returns.task.clone(), "trained" => returns.trained.clone()})?;
         let mut rec = record! {"epoch" => epoch, "models" => set.members, "model_return_mean" => mean(&returns.task), "model_return_trained_mean" => mean(&returns.trained), "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "alpha" => last.alpha, "wall_s" => start.elapsed().as_secs_f64(), "peak_rss_mib" => crate::run::peak_rss_mib()};
-        // Present (null) in every record: every epoch record has the same keys, evaluated or not.
-        for key in ["real_return_mean", "real_return_std", "normalized_score"] {
-            rec.insert(key.into(), serde_json::Value::Null);
-        }
         if epoch % cfg.eval_every.max(1) == 0 || epoch == cfg.epochs {
             let res = evaluate(&mut eval_env, &mut ContextActor::new(&sac, task, device), config.eval.episodes, config.run.seed + 10_000)?;
             rec.insert("real_return_mean".into(), res.mean.into());
