@@ -1,6 +1,7 @@
-"""Table of the candidate pre-fit comparison (sessions 11-12): ReDM-o with its candidates pre-fitted
+"""Table of the candidate pre-fit comparison (sessions 11-13): ReDM-o with its candidates pre-fitted
 5 NLL epochs (`offline.pretrain_epochs = 5`) or until the early-stopping rule stops the fit
-(`pretrain_epochs = 200`), next to MAPLE on the same ensembles, data and evaluation.
+(`pretrain_epochs = 200`), and the session-13 probes (longer ensemble patience, alpha* = 0), next to
+MAPLE on the same ensembles, data and evaluation.
 
 Input: a CSV with the columns variant,algorithm,seed,return,score,train_s,peak_rss_mib,binary,ensemble
 (one row per run; `variant` names the override). Usage:
