@@ -51,9 +51,8 @@ fn each_offline_algorithm_trains_on_collected_data() {
         assert_eq!(run.join("generation.csv").exists(), algo == "redm-o");
         if algo == "redm-o" {
             // Each candidate's pre-fit reports its epochs: here capped at offline.pretrain_epochs = 1.
-            let g = std::fs::read_to_string(run.join("generation.csv")).unwrap();
-            let col = g.lines().next().unwrap().split(',').position(|c| c == "pretrain_epochs").expect("pretrain_epochs column");
-            assert!(g.lines().skip(1).all(|l| l.split(',').nth(col) == Some("1")), "{g}");
+            let pretrain = common::csv_column(&run.join("generation.csv"), "pretrain_epochs");
+            assert!(!pretrain.is_empty() && pretrain.iter().all(|e| e == "1"), "{pretrain:?}");
         }
         assert_eq!(run.join("planner").exists(), algo == "redm-o");
         // `redm eval` rebuilds the run's own learner (plain SAC for MOPO) from its directory.
@@ -177,10 +176,9 @@ fn killed_offline_run_resumes_with_its_history() {
     assert_eq!(column("epoch.csv"), (1..=12).map(|e| e.to_string()).collect::<Vec<_>>());
     assert_eq!(column("generation.csv"), ["1", "3", "5", "7", "9", "11"]);
     // epoch.csv has the evaluation columns though epoch 1 is not evaluated: filled at 5, 10, 12.
-    let csv = std::fs::read_to_string(run.join("epoch.csv")).unwrap();
-    let at = csv.lines().next().unwrap().split(',').position(|c| c == "real_return_mean").expect("real_return_mean column");
-    let evaluated: Vec<&str> = csv.lines().skip(1).filter(|l| !l.split(',').nth(at).unwrap_or("").is_empty()).map(|l| l.split(',').next().unwrap()).collect();
-    assert_eq!(evaluated, ["5", "10", "12"], "{csv}");
+    let epochs = common::csv_column(&run.join("epoch.csv"), "epoch");
+    let evaluated: Vec<&str> = epochs.iter().zip(common::csv_column(&run.join("epoch.csv"), "real_return_mean")).filter(|(_, r)| !r.is_empty()).map(|(e, _)| e.as_str()).collect();
+    assert_eq!(evaluated, ["5", "10", "12"]);
     let jsonl = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"epoch\"")).count(), 12);
     assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"dynamics\"")).count(), 1, "the ensemble is fitted once");

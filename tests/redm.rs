@@ -299,11 +299,8 @@ fn best_in_candidates_keeps_the_best_scoring_snapshot() {
     let o = redm(&args, d.path());
     assert!(o.status.success(), "{}", text(&o));
     let run = std::fs::read_dir(d.path().join("runs/mountain-car/redm")).unwrap().next().unwrap().unwrap().path();
-    let sel = std::fs::read_to_string(run.join("selection.csv")).unwrap();
-    let header: Vec<&str> = sel.lines().next().unwrap().split(',').collect();
-    let col = header.iter().position(|c| *c == "final_set_return_mean").unwrap();
-    let scores: Vec<f64> = sel.lines().skip(1).map(|l| l.split(',').nth(col).unwrap().parse().unwrap()).collect();
-    assert_eq!(scores.len(), 3, "{sel}");
+    let scores: Vec<f64> = common::csv_column(&run.join("selection.csv"), "final_set_return_mean").iter().map(|v| v.parse().unwrap()).collect();
+    assert_eq!(scores.len(), 3, "{scores:?}");
     let best = (0..3).max_by(|&i, &j| scores[i].total_cmp(&scores[j])).unwrap() + 1;
     let policy = std::fs::read(run.join("checkpoints/policy.safetensors")).unwrap();
     assert_eq!(policy, std::fs::read(run.join(format!("checkpoints/snapshots/policy_{best:03}.safetensors"))).unwrap(), "selected {best} of {scores:?}");

@@ -17,3 +17,12 @@ pub fn wait_for_checkpoint(root: &Path, iterations: usize, poll_ms: u64) -> Path
         std::thread::sleep(std::time::Duration::from_millis(poll_ms));
     }
 }
+
+/// The values of column `name` of a metrics CSV, one per data row (empty where a row has none);
+/// panics naming the column and the file's text when the header lacks it.
+pub fn csv_column(path: &Path, name: &str) -> Vec<String> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    let mut lines = text.lines();
+    let col = lines.next().unwrap_or("").split(',').position(|c| c == name).unwrap_or_else(|| panic!("no column {name} in {}:\n{text}", path.display()));
+    lines.map(|l| l.split(',').nth(col).unwrap_or("").to_string()).collect()
+}
