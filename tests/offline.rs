@@ -172,11 +172,10 @@ fn killed_offline_run_resumes_with_its_history() {
     let o = redm(&["train", "--resume", run.to_str().unwrap(), "--quiet"], d.path());
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("resuming"), "{}", text(&o));
-    let column = |file: &str| -> Vec<String> { std::fs::read_to_string(run.join(file)).unwrap().lines().skip(1).map(|l| l.split(',').next().unwrap().to_string()).collect() };
-    assert_eq!(column("epoch.csv"), (1..=12).map(|e| e.to_string()).collect::<Vec<_>>());
-    assert_eq!(column("generation.csv"), ["1", "3", "5", "7", "9", "11"]);
-    // epoch.csv has the evaluation columns though epoch 1 is not evaluated: filled at 5, 10, 12.
     let epochs = common::csv_column(&run.join("epoch.csv"), "epoch");
+    assert_eq!(epochs, (1..=12).map(|e| e.to_string()).collect::<Vec<_>>());
+    assert_eq!(common::csv_column(&run.join("generation.csv"), "epoch"), ["1", "3", "5", "7", "9", "11"]);
+    // epoch.csv has the evaluation columns though epoch 1 is not evaluated: filled at 5, 10, 12.
     let evaluated: Vec<&str> = epochs.iter().zip(common::csv_column(&run.join("epoch.csv"), "real_return_mean")).filter(|(_, r)| !r.is_empty()).map(|(e, _)| e.as_str()).collect();
     assert_eq!(evaluated, ["5", "10", "12"]);
     let jsonl = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();

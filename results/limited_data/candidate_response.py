@@ -3,7 +3,7 @@
 usage: python candidate_response.py RUN_DIR DATA.hdf5 [--real]   (the redm venv's python)
 
 Reads `RUN_DIR/checkpoints/models/set_*.safetensors` (set_000: the supervised elites; set_001…:
-the generated candidates, in the order they joined) with numpy only, and prints per model, on the
+the generated candidates, in the order they joined) with scripts/redm_policy.py's reader, and prints per model, on the
 data's states and actions:
 - gain: sum_j |d v'/d a_j|, the next-step forward velocity (obs index `--velocity`, 8 for
   HalfCheetah) per unit of each action coordinate at a = 0 (finite differences of 0.1);
@@ -12,22 +12,16 @@ data's states and actions:
 `--real` measures the same gain in the real env (`--env`, stock HalfCheetah-v5) from 100 states of
 a uniform-random run, by resetting MuJoCo to each state.
 """
-import argparse, glob, json, os, struct
+import argparse, glob, os, sys
 import h5py
 import numpy as np
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', '..', 'scripts'))
+from redm_policy import load_safetensors  # noqa: E402
 
-def load_safetensors(path):
-    raw = open(path, 'rb').read()
-    n = struct.unpack('<Q', raw[:8])[0]
-    out = {}
-    for k, v in json.loads(raw[8:8 + n]).items():
-        if k == '__metadata__':
-            continue
-        s, e = v['data_offsets']
-        dt = {'F32': np.float32, 'F64': np.float64, 'I64': np.int64}[v['dtype']]
-        out[k] = np.frombuffer(raw[8 + n + s:8 + n + e], dtype=dt).reshape(v['shape'])
-    return out
+
+def load_model(path):
+    return {k: v.numpy() for k, v in load_safetensors(path).items()}
 
 
 def predict(m, obs, act):
@@ -82,7 +76,7 @@ if __name__ == '__main__':
         obs, act, nxt = f['observations'][:], f['actions'][:], f['next_observations'][:]
     print('| model | member | gain | abs(mean Δs) | mse |\n|---|---|---|---|---|')
     for path in sorted(glob.glob(os.path.join(a.run_dir, 'checkpoints', 'models', 'set_*.safetensors'))):
-        m = load_safetensors(path)
+        m = load_model(path)
         d = predict(m, obs, act)
         for e, (g, ad, mse) in enumerate(zip(model_gain(m, obs, a.velocity), np.abs(d).mean((1, 2)), ((d + obs - nxt) ** 2).mean((1, 2)))):
             print(f'| {os.path.basename(path)[:-12]} | {e} | {g:.2f} | {ad:.3f} | {mse:.2f} |')
