@@ -83,7 +83,11 @@ pub struct OfflineConfig {
     pub penalty: f64,
     /// H: synthetic rollout length (Table 3: 20, 10 for some tasks; MOPO's own default is 5).
     pub rollout_horizon: i64,
-    /// Synthetic trajectories per epoch, started from data states.
+    /// Synthetic trajectories per epoch, started from data states. MAPLE and MOPO start 50k every
+    /// 1000 SAC updates (50 per update); 2500 per epoch of 200 updates is a quarter of that, what a
+    /// CPU run affords. redm's earlier 256 (1.3 per update) left SAC too few fresh transitions of
+    /// the current policy: on halfcheetah-medium MOPO scored 7.1 and MAPLE 3.2 with it, 24.8 and
+    /// 18.0 with this (results/mismatch/README.md, session 15).
     pub rollout_batch: i64,
     /// Fraction of real transitions in each SAC minibatch (MOPO / MAPLE: 0.05).
     pub real_ratio: f64,
@@ -103,7 +107,8 @@ pub struct OfflineConfig {
     pub planner_steps: usize,
     /// Std of π_b's Gaussian exploration noise as a fraction of the action bound (TD3: 0.1).
     pub planner_noise: f64,
-    /// Capacity of the synthetic-transition buffer.
+    /// Capacity of the synthetic-transition buffer: 250k keeps the last 5 epochs of rollouts at
+    /// the default batch and H 20 (MAPLE / MOPO's `model_retain_epochs` = 5).
     pub model_buffer: i64,
     /// Evaluate in the real env every this many epochs (and at the end).
     pub eval_every: usize,
@@ -132,7 +137,7 @@ impl Default for OfflineConfig {
             algo: OfflineAlgo::RedmO,
             penalty: 0.25,
             rollout_horizon: 20,
-            rollout_batch: 256,
+            rollout_batch: 2500,
             real_ratio: 0.05,
             epochs: 100,
             sac_updates_per_epoch: 200,
@@ -141,7 +146,7 @@ impl Default for OfflineConfig {
             pretrain_epochs: 200,
             planner_steps: 20_000,
             planner_noise: 0.1,
-            model_buffer: 500_000,
+            model_buffer: 250_000,
             eval_every: 10,
             maple_members: 20,
             maple_elites: 14,
