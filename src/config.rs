@@ -180,7 +180,7 @@ impl Config {
         if !(0.0..=1.0).contains(&o.real_ratio) {
             bail!("key `offline.real_ratio`: expected a fraction in [0, 1], got {}", o.real_ratio);
         }
-        for (k, v) in [("rollout_horizon", o.rollout_horizon), ("rollout_batch", o.rollout_batch), ("model_buffer", o.model_buffer), ("maple_elites", o.maple_elites)] {
+        for (k, v) in [("rollout_horizon", o.rollout_horizon), ("mopo_rollout_horizon", o.mopo_rollout_horizon), ("rollout_batch", o.rollout_batch), ("model_buffer", o.model_buffer), ("maple_elites", o.maple_elites)] {
             if v < 1 {
                 bail!("key `offline.{k}`: expected at least 1, got {v}");
             }

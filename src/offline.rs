@@ -81,8 +81,12 @@ pub struct OfflineConfig {
     pub algo: OfflineAlgo,
     /// Coefficient of MOPO's uncertainty penalty (Table 3: 0.25).
     pub penalty: f64,
-    /// H: synthetic rollout length (Table 3: 20, 10 for some tasks; MOPO's own default is 5).
+    /// H: synthetic rollout length of MAPLE and ReDM-o (Table 3: 20, 10 for some tasks).
     pub rollout_horizon: i64,
+    /// MOPO's own rollout length (Yu et al. 2020; polixir OfflineRL, which the paper ran its
+    /// baselines with "as in their original papers": 5). With Table 3's 20 MOPO fails on
+    /// halfcheetah-medium (score −6.4; 24.5 with 5, results/mismatch/README.md, session 15).
+    pub mopo_rollout_horizon: i64,
     /// Synthetic trajectories per epoch, started from data states. MAPLE and MOPO start 50k every
     /// 1000 SAC updates (50 per update); 2500 per epoch of 200 updates is a quarter of that, what a
     /// CPU run affords. redm's earlier 256 (1.3 per update) left SAC too few fresh transitions of
@@ -137,6 +141,7 @@ impl Default for OfflineConfig {
             algo: OfflineAlgo::RedmO,
             penalty: 0.25,
             rollout_horizon: 20,
+            mopo_rollout_horizon: 5,
             rollout_batch: 2500,
             real_ratio: 0.05,
             epochs: 100,
@@ -264,6 +269,17 @@ fn supervised_ensemble(config: &Config, dcfg: &DynamicsConfig, t: &OfflineTensor
     Ok(ensemble)
 }
 
+impl OfflineConfig {
+    /// The synthetic rollout length `algo` trains with.
+    pub fn horizon(&self) -> i64 {
+        if self.algo == OfflineAlgo::Mopo {
+            self.mopo_rollout_horizon
+        } else {
+            self.rollout_horizon
+        }
+    }
+}
+
 /// Epochs among 1..=`epochs` that start with a new generated candidate (ReDM-o).
 fn generation_epochs(cfg: &OfflineConfig, epochs: usize) -> usize {
     if cfg.algo != OfflineAlgo::RedmO || epochs == 0 {
@@ -376,10 +392,10 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     let draw_starts = || t.obs.index_select(0, &Tensor::randint(t.obs.size()[0], [cfg.rollout_batch], (Kind::Int64, device)));
     if resume {
         // As many rollout batches as the lost buffer held (up to its capacity).
-        let batches = done.min((cfg.model_buffer / (cfg.rollout_batch * cfg.rollout_horizon).max(1)) as usize);
+        let batches = done.min((cfg.model_buffer / (cfg.rollout_batch * cfg.horizon()).max(1)) as usize);
         tch::manual_seed(config.run.seed as i64 * 1_000_003 - 1);
         for _ in 0..batches {
-            rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.rollout_horizon, Some(&penalty));
+            rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.horizon(), Some(&penalty));
         }
     }
     let mut eval_env = GymEnv::for_task(task, config.run.param)?;
@@ -398,7 +414,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
             candidates.push(model);
             set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
         }
-        let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.rollout_horizon, Some(&penalty));
+        let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.horizon(), Some(&penalty));
         let k = sac.context_len;
         let mut last = Default::default();
         for _ in 0..cfg.sac_updates_per_epoch {
@@ -428,4 +444,17 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     }
     bar.finish_and_clear();
     Ok(OfflineResult { sac, candidates, evals, run })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// MOPO rolls out with its own length, MAPLE and ReDM-o with Table 3's.
+    #[test]
+    fn each_algorithm_rolls_out_with_its_own_horizon() {
+        let cfg = OfflineConfig { rollout_horizon: 20, mopo_rollout_horizon: 5, ..OfflineConfig::default() };
+        let h = |algo| OfflineConfig { algo, ..cfg.clone() }.horizon();
+        assert_eq!((h(OfflineAlgo::Mopo), h(OfflineAlgo::Maple), h(OfflineAlgo::RedmO)), (5, 20, 20));
+    }
 }

@@ -719,6 +719,9 @@ pub fn starts_for(task: Task, cfg: &RedmConfig, members: i64, n: i64, device: De
     initial_states(task, cfg, members * ((n + members - 1) / members), device)
 }
 
+/// Rows per chunk of [`Penalty::uncertainty`]'s full-ensemble forward.
+const PENALTY_CHUNK_ROWS: i64 = 8192;
+
 /// MOPO's uncertainty penalty (Yu et al. 2020), used by MOPO, MAPLE and ReDM-o: synthetic rewards
 /// become r - `coef` · min(max_i ||σ_i(s, a)||₂, `max`) over the members of a supervised ensemble,
 /// then clipped to `clip` (MAPLE's reward clip; MOPO has neither cap nor clip).
@@ -730,13 +733,26 @@ pub struct Penalty<'a> {
 }
 
 impl Penalty<'_> {
-    /// u(s, a) for rows `s` [B, o], `a` [B, a]: [B], capped at `max`.
+    /// u(s, a) for rows `s` [B, o], `a` [B, a]: [B], capped at `max`. The full ensemble runs on
+    /// [`PENALTY_CHUNK_ROWS`] rows at a time: all B·H rows of a rollout batch at once would hold
+    /// members × rows × width activations (0.8 GB a layer for MAPLE's 20 members at 2500 × 20 rows).
     pub fn uncertainty(&self, s: &Tensor, a: &Tensor) -> Tensor {
         tch::no_grad(|| {
-            let (_, logvar) = self.ensemble.forward(s, a);
-            let o = self.ensemble.obs_dim;
-            let std = (logvar.narrow(-1, 0, o) * 0.5).exp() * self.ensemble.delta_scale();
-            std.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().amax(&[0i64][..], false).clamp_max(self.max)
+            let (rows, o) = (s.size()[0], self.ensemble.obs_dim);
+            let scale = self.ensemble.delta_scale();
+            let chunks: Vec<Tensor> = (0..rows)
+                .step_by(PENALTY_CHUNK_ROWS as usize)
+                .map(|i| {
+                    let n = PENALTY_CHUNK_ROWS.min(rows - i);
+                    let (_, logvar) = self.ensemble.forward(&s.narrow(0, i, n), &a.narrow(0, i, n));
+                    let std = (logvar.narrow(-1, 0, o) * 0.5).exp() * &scale;
+                    std.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().amax(&[0i64][..], false)
+                })
+                .collect();
+            if chunks.is_empty() {
+                return s.new_zeros([0], (Kind::Float, s.device()));
+            }
+            Tensor::cat(&chunks, 0).clamp_max(self.max)
         })
     }
 
@@ -1279,6 +1295,26 @@ mod tests {
         assert!(bool::try_from(chunked.allclose(&whole, 1e-5, 1e-5, false)).unwrap());
         // The returns vary across branches (the comparison is not of constants).
         assert!(f64::try_from(whole.std(true)).unwrap() > 0.1);
+    }
+
+    /// Two chunks and a remainder of rows give what one forward of the ensemble over all rows
+    /// gives: the max over members of the norm of the std of Δs in state units.
+    #[test]
+    fn chunked_penalty_equals_one_batch() {
+        tch::manual_seed(3);
+        let dcfg = DynamicsConfig { members: 4, elites: 2, hidden: vec![16], weight_decay: vec![0.0, 0.0], ..DynamicsConfig::default() };
+        let ens = GaussianEnsemble::new(3, 1, &dcfg, Device::Cpu).unwrap();
+        let rows = 2 * PENALTY_CHUNK_ROWS + 5;
+        let s = Tensor::randn([rows, 3], (Kind::Float, Device::Cpu)) * 3.0;
+        let a = Tensor::rand([rows, 1], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let p = Penalty { ensemble: &ens, coef: 1.0, max: f64::INFINITY, clip: None };
+        let chunked = p.uncertainty(&s, &a);
+        let (_, logvar) = tch::no_grad(|| ens.forward(&s, &a));
+        let whole = ((logvar.narrow(-1, 0, 3) * 0.5).exp() * ens.delta_scale()).square().sum_dim_intlist(-1, false, Kind::Float).sqrt().amax(&[0i64][..], false);
+        assert_eq!(chunked.size(), [rows]);
+        assert!(bool::try_from(chunked.allclose(&whole, 1e-6, 1e-6, false)).unwrap());
+        assert!(f64::try_from(whole.std(true)).unwrap() > 1e-3, "u varies across rows");
+        assert_eq!(Penalty { max: 0.5, ..p }.uncertainty(&s, &a).max().double_value(&[]), 0.5f64.min(whole.max().double_value(&[])));
     }
 
     #[test]
