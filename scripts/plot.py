@@ -1,6 +1,6 @@
 """Draws a PNG line plot from a JSON spec (used by redm for learning curves and error curves).
 
-Spec: {"title": str, "xlabel": str, "ylabel": str, "logx": bool (optional), "logy": bool (optional),
+Spec: {"title": str, "size": [w, h] inches (optional), "xlabel": str, "ylabel": str, "logx": bool (optional), "logy": bool (optional),
        "series": [{"label": str, "x": [...], "y": [...], "yerr": [...] (optional)}]}
 Usage: python scripts/plot.py SPEC.json OUT.png
 """
@@ -18,7 +18,7 @@ def main():
     spec_path, out = sys.argv[1], sys.argv[2]
     with open(spec_path) as f:
         spec = json.load(f)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    fig, ax = plt.subplots(figsize=spec.get("size", (6.4, 4.0)), dpi=120)
     for s in spec["series"]:
         (line,) = ax.plot(s["x"], s["y"], label=s.get("label"), marker="o" if len(s["x"]) <= 25 else None, ms=3)
         if s.get("yerr"):

@@ -1,0 +1,25 @@
+"""Learning curves of the halfcheetah-medium runs with sparse (256 per epoch) and dense (2500 / 10000
+per epoch) synthetic rollouts: D4RL-normalised score of the in-training evaluation (10 episodes,
+seed 10000) against SAC updates (200 per epoch).
+
+usage: python3 curves.py   (writes curves.png beside it; needs matplotlib: the redm venv's python)
+"""
+import csv, json, os, subprocess, sys, tempfile
+
+here = os.path.dirname(os.path.abspath(__file__))
+runs = [('mopo_sparse', 'MOPO, H 20, 256 starts / epoch'), ('mopo_h5_sparse', 'MOPO, H 5, 256'),
+        ('mopo_h20_dense', 'MOPO, H 20, 2500'), ('mopo_dense', 'MOPO, H 5, 2500 (default)'),
+        ('mopo_dense500', 'MOPO, H 5, 10000 (500 epochs)'), ('maple_sparse', 'MAPLE, H 20, 256'),
+        ('maple_dense', 'MAPLE, H 20, 2500 (default)'), ('redmo_sparse', 'ReDM-o, H 20, 256'), ('redmo_dense', 'ReDM-o, H 20, 2500 (default)')]
+series = []
+for tag, label in runs:
+    path = os.path.join(here, f'hc_medium_{tag}.epoch.csv')
+    if not os.path.exists(path):
+        continue
+    rows = [r for r in csv.DictReader(open(path)) if r['normalized_score']]
+    series.append({'label': label, 'x': [200 * int(r['epoch']) for r in rows], 'y': [float(r['normalized_score']) for r in rows]})
+spec = {'size': [9, 5.5], 'title': 'halfcheetah-medium (200k, redm collect), seed 0', 'xlabel': 'SAC updates', 'ylabel': 'D4RL-normalised score', 'series': series}
+with tempfile.NamedTemporaryFile('w', suffix='.json', delete=False) as f:
+    json.dump(spec, f)
+subprocess.run([sys.executable, os.path.join(here, '..', '..', '..', 'scripts', 'plot.py'), f.name, os.path.join(here, 'curves.png')], check=True)
+os.unlink(f.name)
