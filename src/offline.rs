@@ -85,13 +85,15 @@ pub struct OfflineConfig {
     pub rollout_horizon: i64,
     /// MOPO's own rollout length (Yu et al. 2020; polixir OfflineRL, which the paper ran its
     /// baselines with "as in their original papers": 5). With Table 3's 20 MOPO fails on
-    /// halfcheetah-medium (score −6.4; 24.5 with 5, results/mismatch/README.md, session 15).
+    /// halfcheetah-medium (seed 0: −6.4, 24.5 with 5) but is better on hopper-medium (10.0 against
+    /// 3.2; results/mismatch/README.md, session 15).
     pub mopo_rollout_horizon: i64,
     /// Synthetic trajectories per epoch, started from data states. MAPLE and MOPO start 50k every
     /// 1000 SAC updates (50 per update); 2500 per epoch of 200 updates is a quarter of that, what a
     /// CPU run affords. redm's earlier 256 (1.3 per update) left SAC too few fresh transitions of
-    /// the current policy: on halfcheetah-medium MOPO scored 7.1 and MAPLE 3.2 with it, 24.8 and
-    /// 18.0 with this (results/mismatch/README.md, session 15).
+    /// the current policy: on halfcheetah-medium (seed 0) MOPO scored 7.1 and MAPLE 3.2 with it,
+    /// 24.5 and 18.0 with this; MOPO's seed 1 stayed at 4.1, and with 100k updates MOPO climbs to
+    /// 37 where the sparse buffer diverged (results/mismatch/README.md, session 15).
     pub rollout_batch: i64,
     /// Fraction of real transitions in each SAC minibatch (MOPO / MAPLE: 0.05).
     pub real_ratio: f64,
@@ -158,6 +160,17 @@ impl Default for OfflineConfig {
             value_clip: true,
             max_penalty: 20.0,
             ensemble_cache: true,
+        }
+    }
+}
+
+impl OfflineConfig {
+    /// The synthetic rollout length `algo` trains with.
+    pub fn horizon(&self) -> i64 {
+        if self.algo == OfflineAlgo::Mopo {
+            self.mopo_rollout_horizon
+        } else {
+            self.rollout_horizon
         }
     }
 }
@@ -267,17 +280,6 @@ fn supervised_ensemble(config: &Config, dcfg: &DynamicsConfig, t: &OfflineTensor
     rec.insert("cache".into(), if config.offline.ensemble_cache { "miss" } else { "off" }.into());
     metrics.log("dynamics", &rec)?;
     Ok(ensemble)
-}
-
-impl OfflineConfig {
-    /// The synthetic rollout length `algo` trains with.
-    pub fn horizon(&self) -> i64 {
-        if self.algo == OfflineAlgo::Mopo {
-            self.mopo_rollout_horizon
-        } else {
-            self.rollout_horizon
-        }
-    }
 }
 
 /// Epochs among 1..=`epochs` that start with a new generated candidate (ReDM-o).
