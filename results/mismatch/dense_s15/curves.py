@@ -1,25 +1,31 @@
-"""Learning curves of the halfcheetah-medium runs with sparse (256 per epoch) and dense (2500 / 10000
-per epoch) synthetic rollouts: D4RL-normalised score of the in-training evaluation (10 episodes,
-seed 10000) against SAC updates (200 per epoch).
+"""Learning curves of the medium-data runs: on halfcheetah-medium sparse (256 per epoch) and dense
+(2500 / 10000 per epoch) synthetic rollouts, on hopper-medium the dense runs and MOPO at H 20 for
+500 epochs: D4RL-normalised score of the in-training evaluation (10 episodes, seed 10000) against
+SAC updates (200 per epoch).
 
-usage: python3 curves.py   (writes curves.png beside it; needs matplotlib: the redm venv's python)
+usage: python3 curves.py [halfcheetah|hopper]   (writes curves.png / curves_hopper.png beside it;
+needs matplotlib: the redm venv's python)
 """
 import csv, json, os, subprocess, sys, tempfile
 
 here = os.path.dirname(os.path.abspath(__file__))
+task = sys.argv[1] if len(sys.argv) > 1 else 'halfcheetah'
 runs = [('mopo_sparse', 'MOPO, H 20, 256 starts / epoch'), ('mopo_h5_sparse', 'MOPO, H 5, 256'),
         ('mopo_h20_dense', 'MOPO, H 20, 2500'), ('mopo_dense', 'MOPO, H 5, 2500 (default)'),
         ('mopo_dense500', 'MOPO, H 5, 10000 (500 epochs)'), ('maple_sparse', 'MAPLE, H 20, 256'),
         ('maple_dense', 'MAPLE, H 20, 2500 (default)'), ('redmo_sparse', 'ReDM-o, H 20, 256'), ('redmo_dense', 'ReDM-o, H 20, 2500 (default)')]
+if task == 'hopper':
+    runs = [('mopo_dense', 'MOPO, H 5, 2500 (default)'), ('mopo_h20_500ep', 'MOPO, H 20, 2500 (500 epochs)'),
+            ('maple_dense', 'MAPLE, H 20, 2500 (default)'), ('redmo_dense', 'ReDM-o, H 20, 2500 (default)')]
 series = []
 for tag, label in runs:
-    path = os.path.join(here, f'hc_medium_{tag}.epoch.csv')
+    path = os.path.join(here, f"{'hopper' if task == 'hopper' else 'hc'}_medium_{tag}.epoch.csv")
     if not os.path.exists(path):
         continue
     rows = [r for r in csv.DictReader(open(path)) if r['normalized_score']]
     series.append({'label': label, 'x': [200 * int(r['epoch']) for r in rows], 'y': [float(r['normalized_score']) for r in rows]})
-spec = {'size': [9, 5.5], 'title': 'halfcheetah-medium (200k, redm collect), seed 0', 'xlabel': 'SAC updates', 'ylabel': 'D4RL-normalised score', 'series': series}
+spec = {'size': [9, 5.5], 'title': f'{task}-medium (200k, redm collect), seed 0', 'xlabel': 'SAC updates', 'ylabel': 'D4RL-normalised score', 'series': series}
 with tempfile.NamedTemporaryFile('w', suffix='.json', delete=False) as f:
     json.dump(spec, f)
-subprocess.run([sys.executable, os.path.join(here, '..', '..', '..', 'scripts', 'plot.py'), f.name, os.path.join(here, 'curves.png')], check=True)
+subprocess.run([sys.executable, os.path.join(here, '..', '..', '..', 'scripts', 'plot.py'), f.name, os.path.join(here, 'curves.png' if task == 'halfcheetah' else f'curves_{task}.png')], check=True)
 os.unlink(f.name)
