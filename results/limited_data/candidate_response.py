@@ -24,8 +24,9 @@ def load_model(path):
     return {k: v.numpy() for k, v in load_safetensors(path).items()}
 
 
-def predict(m, obs, act):
-    """redm's GaussianEnsemble::forward (no kinematic prior): mean Δs [E, B, o] in state units."""
+def forward(m, obs, act):
+    """redm's GaussianEnsemble network (no kinematic prior): raw outputs [E, B, 2o], the mean of
+    the standardised Δs then the unclamped log-variance."""
     mu, sd = m.get('scaler_mu', m.get('scaler.mu')), m.get('scaler_std', m.get('scaler.std'))
     h = (np.concatenate([obs, act], -1) - mu) / sd
     layers = sorted((k[:-7] for k in m if k.startswith('backbones.') and k.endswith('.weight')), key=lambda k: int(k.split('.')[1])) + ['output_layer']
@@ -35,6 +36,12 @@ def predict(m, obs, act):
         h = h @ m[name + '.weight'] + m[name + '.bias']
         if i + 1 < len(layers):
             h = h / (1 + np.exp(-h))
+    return h
+
+
+def predict(m, obs, act):
+    """Mean Δs [E, B, o] in state units."""
+    h = forward(m, obs, act)
     return h[..., :h.shape[-1] // 2] * m['target_scale']
 
 

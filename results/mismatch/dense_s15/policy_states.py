@@ -28,8 +28,8 @@ import numpy as np
 here = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(here, '..', '..', '..', 'scripts'))
 sys.path.insert(0, os.path.join(here, '..', '..', 'limited_data'))
-from redm_policy import RedmPolicy, load_safetensors  # noqa: E402
-from candidate_response import predict  # noqa: E402
+from redm_policy import RedmPolicy  # noqa: E402
+from candidate_response import forward, load_model as load, predict  # noqa: E402
 
 
 def hopper_terminal(s):
@@ -46,10 +46,6 @@ TASKS = {
     'hopper': dict(env='Hopper-v5', angle=1, vel=5, ctrl=1e-3, healthy=1.0, terminal=hopper_terminal,
                    bounds=(np.array([0.0, -1, -3, -3, -3] + [-10.0] * 6), np.array([2.0, 1, 3, 3, 3] + [10.0] * 6))),
 }
-
-
-def load(path):
-    return {k: v.numpy() for k, v in load_safetensors(path).items()}
 
 
 def critic(p, obs, act):
@@ -70,13 +66,7 @@ def critic(p, obs, act):
 
 def uncertainty(m, obs, act):
     """Penalty::uncertainty: max over members of ||σ(Δs)|| in state units (soft-clamped log-var)."""
-    mu, sd = m.get('scaler_mu', m.get('scaler.mu')), m.get('scaler_std', m.get('scaler.std'))
-    h = (np.concatenate([obs, act], -1) - mu) / sd
-    layers = sorted((k[:-7] for k in m if k.startswith('backbones.') and k.endswith('.weight')), key=lambda k: int(k.split('.')[1])) + ['output_layer']
-    for i, name in enumerate(layers):
-        h = h @ m[name + '.weight'] + m[name + '.bias']
-        if i + 1 < len(layers):
-            h = h / (1 + np.exp(-h))
+    h = forward(m, obs, act)
     o = h.shape[-1] // 2
     hi, lo = m['max_logvar'], m['min_logvar']
     lv = hi - np.logaddexp(0, hi - h[..., o:])
