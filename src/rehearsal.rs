@@ -738,20 +738,18 @@ impl Penalty<'_> {
     /// members × rows × width activations (0.8 GB a layer for MAPLE's 20 members at 2500 × 20 rows).
     pub fn uncertainty(&self, s: &Tensor, a: &Tensor) -> Tensor {
         tch::no_grad(|| {
-            let (rows, o) = (s.size()[0], self.ensemble.obs_dim);
-            let scale = self.ensemble.delta_scale();
-            let chunks: Vec<Tensor> = (0..rows)
-                .step_by(PENALTY_CHUNK_ROWS as usize)
-                .map(|i| {
-                    let n = PENALTY_CHUNK_ROWS.min(rows - i);
-                    let (_, logvar) = self.ensemble.forward(&s.narrow(0, i, n), &a.narrow(0, i, n));
+            let (o, scale) = (self.ensemble.obs_dim, self.ensemble.delta_scale());
+            // `split` yields at least one (possibly empty) chunk, so `cat` always has an input.
+            let chunks: Vec<Tensor> = s
+                .split(PENALTY_CHUNK_ROWS, 0)
+                .iter()
+                .zip(a.split(PENALTY_CHUNK_ROWS, 0).iter())
+                .map(|(s, a)| {
+                    let (_, logvar) = self.ensemble.forward(s, a);
                     let std = (logvar.narrow(-1, 0, o) * 0.5).exp() * &scale;
                     std.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().amax(&[0i64][..], false)
                 })
                 .collect();
-            if chunks.is_empty() {
-                return s.new_zeros([0], (Kind::Float, s.device()));
-            }
             Tensor::cat(&chunks, 0).clamp_max(self.max)
         })
     }
@@ -1315,6 +1313,7 @@ mod tests {
         assert!(bool::try_from(chunked.allclose(&whole, 1e-6, 1e-6, false)).unwrap());
         assert!(f64::try_from(whole.std(true)).unwrap() > 1e-3, "u varies across rows");
         assert_eq!(Penalty { max: 0.5, ..p }.uncertainty(&s, &a).max().double_value(&[]), 0.5f64.min(whole.max().double_value(&[])));
+        assert_eq!(p.uncertainty(&s.narrow(0, 0, 0), &a.narrow(0, 0, 0)).size(), [0], "no rows, no penalties");
     }
 
     #[test]
