@@ -114,7 +114,9 @@ pub struct OfflineConfig {
     /// Std of π_b's Gaussian exploration noise as a fraction of the action bound (TD3: 0.1).
     pub planner_noise: f64,
     /// Capacity of the synthetic-transition buffer: 250k keeps the last 5 epochs of rollouts at
-    /// the default batch and H 20 (MAPLE / MOPO's `model_retain_epochs` = 5).
+    /// the default batch and H 20 (MAPLE's `model_retain_epochs` = 5); MOPO's 5-step rollouts
+    /// fill it in 20 epochs. Keeping every epoch (5M) did not change halfcheetah-random-5000
+    /// (seed 0: 1.4 against 2.0 with 250k; results/limited_data/README.md, session 17).
     pub model_buffer: i64,
     /// Evaluate in the real env every this many epochs (and at the end).
     pub eval_every: usize,
