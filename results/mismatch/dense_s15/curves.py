@@ -3,8 +3,11 @@
 500 epochs: D4RL-normalised score of the in-training evaluation (10 episodes, seed 10000) against
 SAC updates (200 per epoch).
 
-usage: python3 curves.py [halfcheetah|hopper]   (writes curves.png / curves_hopper.png beside it;
-needs matplotlib: the redm venv's python)
+Mode `s18`: session 18's halfcheetah-medium runs of every algorithm at 300 epochs (60k updates),
+epoch CSVs in ../s18_e300/ (AMD machine, data made again in session 17).
+
+usage: python3 curves.py [halfcheetah|hopper|s18]   (writes curves.png / curves_hopper.png beside
+it, ../s18_e300/curves.png for s18; needs matplotlib: the redm venv's python)
 """
 import csv, json, os, subprocess, sys, tempfile
 
@@ -17,15 +20,20 @@ runs = [('mopo_sparse', 'MOPO, H 20, 256 starts / epoch'), ('mopo_h5_sparse', 'M
 if task == 'hopper':
     runs = [('mopo_dense', 'MOPO, H 5, 2500 (default)'), ('mopo_h20_500ep', 'MOPO, H 20, 2500 (500 epochs)'),
             ('maple_dense', 'MAPLE, H 20, 2500 (default)'), ('redmo_dense', 'ReDM-o, H 20, 2500 (default)')]
+folder, title, png = here, f'{task}-medium (200k, redm collect), seed 0', os.path.join(here, 'curves.png' if task == 'halfcheetah' else f'curves_{task}.png')
+if task == 's18':
+    runs = [('redmo_e300', 'ReDM-o'), ('maple_e300', 'MAPLE'), ('mopo_e300', 'MOPO (H 5)'), ('td3bc_e300', 'TD3+BC')]
+    folder = os.path.join(here, '..', 's18_e300')
+    title, png = 'halfcheetah-medium (200k, made again in session 17), seed 0, defaults, 300 epochs', os.path.join(folder, 'curves.png')
 series = []
 for tag, label in runs:
-    path = os.path.join(here, f"{'hopper' if task == 'hopper' else 'hc'}_medium_{tag}.epoch.csv")
+    path = os.path.join(folder, f"{'hopper' if task == 'hopper' else 'hc'}_medium_{tag}.epoch.csv")
     if not os.path.exists(path):
         continue
     rows = [r for r in csv.DictReader(open(path)) if r['normalized_score']]
     series.append({'label': label, 'x': [200 * int(r['epoch']) for r in rows], 'y': [float(r['normalized_score']) for r in rows]})
-spec = {'size': [9, 5.5], 'title': f'{task}-medium (200k, redm collect), seed 0', 'xlabel': 'SAC updates', 'ylabel': 'D4RL-normalised score', 'series': series}
+spec = {'size': [9, 5.5], 'title': title, 'xlabel': 'SAC updates', 'ylabel': 'D4RL-normalised score', 'series': series}
 with tempfile.NamedTemporaryFile('w', suffix='.json', delete=False) as f:
     json.dump(spec, f)
-subprocess.run([sys.executable, os.path.join(here, '..', '..', '..', 'scripts', 'plot.py'), f.name, os.path.join(here, 'curves.png' if task == 'halfcheetah' else f'curves_{task}.png')], check=True)
+subprocess.run([sys.executable, os.path.join(here, '..', '..', '..', 'scripts', 'plot.py'), f.name, png], check=True)
 os.unlink(f.name)
