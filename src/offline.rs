@@ -411,30 +411,39 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     for epoch in done + 1..=cfg.epochs {
         // Reproducible per epoch, also across a resume.
         tch::manual_seed(config.run.seed as i64 * 1_000_003 + epoch as i64);
+        // Where the epoch's time goes, logged with its metrics.
+        let mut gen_seconds = 0.0;
         if cfg.algo == OfflineAlgo::RedmO && (epoch - 1) % cfg.generation_interval.max(1) == 0 {
             let guide = OfflineGuide { data: &t, planner: &planner_fn, alpha_star: cfg.alpha_star, pretrain: crate::dynamics::DynamicsConfig { members: 1, elites: 1, max_epochs: cfg.pretrain_epochs, predict_reward: false, ..dcfg.clone() }, nll_batch: config.dynamics.batch_size, seed: config.run.seed + epoch as u64 };
             let (model, gen) = rehearsal::generate_candidate(task, &redm_cfg, &sac, Some(&guide), device)?;
             metrics.log("generation", &record! {"epoch" => epoch, "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean, "nll" => gen.ppo.aux_loss, "pretrain_epochs" => gen.pretrain_epochs, "seconds" => gen.seconds})?;
             candidates.push(model);
             set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
+            gen_seconds = gen.seconds;
         }
+        let clock = Instant::now();
         let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.horizon(), Some(&penalty));
+        let rollout_seconds = clock.elapsed().as_secs_f64();
+        let clock = Instant::now();
         let k = sac.context_len;
         let mut last = Default::default();
         for _ in 0..cfg.sac_updates_per_epoch {
             let batch = Batch::cat(&[real.sample(n_real, k), model_buf.sample(n_model, k)]);
             last = sac.update_on(&batch);
         }
+        let update_seconds = clock.elapsed().as_secs_f64();
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         metrics.log("model_returns", &record! {"epoch" => epoch, "returns" => returns.task.clone(), "trained" => returns.trained.clone()})?;
-        let mut rec = record! {"epoch" => epoch, "models" => set.members, "model_return_mean" => mean(&returns.task), "model_return_trained_mean" => mean(&returns.trained), "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "alpha" => last.alpha, "wall_s" => start.elapsed().as_secs_f64(), "peak_rss_mib" => crate::run::peak_rss_mib()};
+        let mut rec = record! {"epoch" => epoch, "models" => set.members, "model_return_mean" => mean(&returns.task), "model_return_trained_mean" => mean(&returns.trained), "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "alpha" => last.alpha, "gen_seconds" => gen_seconds, "rollout_seconds" => rollout_seconds, "update_seconds" => update_seconds, "wall_s" => start.elapsed().as_secs_f64(), "peak_rss_mib" => crate::run::peak_rss_mib()};
         if epoch % cfg.eval_every.max(1) == 0 || epoch == cfg.epochs {
+            let clock = Instant::now();
             let res = evaluate(&mut eval_env, &mut ContextActor::new(&sac, task, device), config.eval.episodes, config.run.seed + 10_000)?;
             rec.insert("real_return_mean".into(), res.mean.into());
             rec.insert("real_return_std".into(), res.std.into());
             if let Ok(score) = datasets::normalized_score(task.name(), res.mean) {
                 rec.insert("normalized_score".into(), score.into());
             }
+            rec.insert("eval_seconds".into(), clock.elapsed().as_secs_f64().into());
             evals.push((epoch, res.mean));
             bar.set_message(format!("return {:.1}", res.mean));
         }
