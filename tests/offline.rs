@@ -36,6 +36,10 @@ fn each_offline_algorithm_trains_on_collected_data() {
         let csv = std::fs::read_to_string(run.join("epoch.csv")).unwrap();
         assert_eq!(csv.lines().count(), 3, "{algo}: {csv}");
         assert!(csv.lines().next().unwrap().contains("real_return_mean"));
+        // Each epoch says where its time went; only ReDM-o generates (here at epoch 1 and 2).
+        let seconds = |c: &str| -> Vec<f64> { common::csv_column(&run.join("epoch.csv"), c).iter().map(|v| v.parse().unwrap()).collect() };
+        assert!(seconds("rollout_seconds").iter().chain(&seconds("update_seconds")).all(|&t| t > 0.0), "{algo}: {csv}");
+        assert!(seconds("gen_seconds").iter().all(|&t| (t > 0.0) == (algo == "redm-o")), "{algo}: {csv}");
         assert!(run.join("export/policy.pt").exists() && run.join("dynamics.csv").exists());
         // The ensemble fit logs every epoch as it goes (dynamics.max_epochs = 2 here).
         let epochs = std::fs::read_to_string(run.join("dynamics_epoch.csv")).unwrap();
@@ -77,7 +81,7 @@ fn each_offline_algorithm_trains_on_collected_data() {
         let run = std::fs::read_dir(d.path().join(format!("{root}/inverted-pendulum/maple"))).unwrap().map(|e| e.unwrap().path()).max().unwrap();
         let csv = std::fs::read_to_string(run.join("epoch.csv")).unwrap();
         let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-        let keep: Vec<usize> = (0..header.len()).filter(|&i| !matches!(header[i], "wall_s" | "peak_rss_mib")).collect();
+        let keep: Vec<usize> = (0..header.len()).filter(|&i| !common::is_timing(header[i])).collect();
         csv.lines().map(|l| keep.iter().map(|&i| l.split(',').nth(i).unwrap_or("").to_string()).collect::<Vec<_>>().join(",")).collect()
     };
     assert_eq!(epochs("runs"), epochs("fitted"));

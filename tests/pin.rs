@@ -9,11 +9,9 @@
 use std::path::Path;
 use std::process::Command;
 
-const GOLDEN: &str = "tests/golden/redm_tiny_seed5.csv";
+mod common;
 
-fn is_timing(column: &str) -> bool {
-    column.ends_with("_seconds") || column == "wall_s" || column == "peak_rss_mib"
-}
+const GOLDEN: &str = "tests/golden/redm_tiny_seed5.csv";
 
 fn run_tiny(dir: &Path) -> String {
     let args = [
@@ -43,7 +41,7 @@ fn parse(csv: &str) -> Vec<(String, Vec<f64>)> {
     header
         .iter()
         .enumerate()
-        .filter(|(_, c)| !is_timing(c))
+        .filter(|(_, c)| !common::is_timing(c))
         .map(|(j, c)| (c.to_string(), rows.iter().map(|r| r[j].parse::<f64>().unwrap_or(f64::NAN)).collect()))
         .collect()
 }

@@ -1,4 +1,6 @@
-//! Helpers shared by the integration tests (each test file is its own crate: `mod common;`).
+//! Helpers shared by the integration tests (each test file is its own crate: `mod common;`, and
+//! uses a subset of them).
+#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 
@@ -25,4 +27,10 @@ pub fn csv_column(path: &Path, name: &str) -> Vec<String> {
     let mut lines = text.lines();
     let col = lines.next().unwrap_or("").split(',').position(|c| c == name).unwrap_or_else(|| panic!("no column {name} in {}:\n{text}", path.display()));
     lines.map(|l| l.split(',').nth(col).unwrap_or("").to_string()).collect()
+}
+
+/// Columns of a metrics CSV that measure the machine (time, memory), not the run's results: left
+/// out wherever two runs are compared.
+pub fn is_timing(column: &str) -> bool {
+    column.ends_with("_seconds") || column == "wall_s" || column == "peak_rss_mib"
 }
