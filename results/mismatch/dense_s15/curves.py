@@ -6,10 +6,14 @@ SAC updates (200 per epoch).
 Mode `s18`: session 18's halfcheetah-medium runs of every algorithm at 300 epochs (60k updates),
 epoch CSVs in ../s18_e300/ (AMD machine, data made again in session 17).
 
-usage: python3 curves.py [halfcheetah|hopper|s18]   (writes curves.png / curves_hopper.png beside
-it, ../s18_e300/curves.png for s18; needs matplotlib: the redm venv's python)
+Mode `s19`: session 19's hopper-random runs at today's defaults (20k updates), the mean over the
+seeds of each algorithm, epoch CSVs in ../s19_hopper_random/.
+
+usage: python3 curves.py [halfcheetah|hopper|s18|s19]   (writes curves.png / curves_hopper.png
+beside it, ../s18_e300/curves.png for s18, ../s19_hopper_random/curves.png for s19; needs
+matplotlib: the redm venv's python)
 """
-import csv, json, os, subprocess, sys, tempfile
+import csv, glob, json, os, subprocess, sys, tempfile
 
 here = os.path.dirname(os.path.abspath(__file__))
 task = sys.argv[1] if len(sys.argv) > 1 else 'halfcheetah'
@@ -25,13 +29,21 @@ if task == 's18':
     runs = [('redmo_e300', 'ReDM-o'), ('maple_e300', 'MAPLE'), ('mopo_e300', 'MOPO (H 5)'), ('td3bc_e300', 'TD3+BC')]
     folder = os.path.join(here, '..', 's18_e300')
     title, png = 'halfcheetah-medium (200k, made again in session 17), seed 0, defaults, 300 epochs', os.path.join(folder, 'curves.png')
+# Each run tag names one epoch CSV, or (s19) a glob over the seeds whose curves are averaged.
+files = lambda tag: [os.path.join(folder, f"{'hopper' if task == 'hopper' else 'hc'}_medium_{tag}.epoch.csv")]
+if task == 's19':
+    runs = [('redmo', 'ReDM-o'), ('maple', 'MAPLE'), ('mopo', 'MOPO (H 5)'), ('td3bc', 'TD3+BC')]
+    folder = os.path.join(here, '..', 's19_hopper_random')
+    title, png = 'hopper-random (200k, redm collect), defaults, mean over seeds', os.path.join(folder, 'curves.png')
+    files = lambda tag: sorted(glob.glob(os.path.join(folder, f'hopper_random_{tag}_s*.epoch.csv')))
 series = []
 for tag, label in runs:
-    path = os.path.join(folder, f"{'hopper' if task == 'hopper' else 'hc'}_medium_{tag}.epoch.csv")
-    if not os.path.exists(path):
+    curves = [[r for r in csv.DictReader(open(p)) if r['normalized_score']] for p in files(tag) if os.path.exists(p)]
+    if not curves:
         continue
-    rows = [r for r in csv.DictReader(open(path)) if r['normalized_score']]
-    series.append({'label': label, 'x': [200 * int(r['epoch']) for r in rows], 'y': [float(r['normalized_score']) for r in rows]})
+    n = min(len(c) for c in curves)
+    y = [sum(float(c[i]['normalized_score']) for c in curves) / len(curves) for i in range(n)]
+    series.append({'label': label + (f' ({len(curves)} seeds)' if task == 's19' else ''), 'x': [200 * int(curves[0][i]['epoch']) for i in range(n)], 'y': y})
 spec = {'size': [9, 5.5], 'title': title, 'xlabel': 'SAC updates', 'ylabel': 'D4RL-normalised score', 'series': series}
 with tempfile.NamedTemporaryFile('w', suffix='.json', delete=False) as f:
     json.dump(spec, f)
