@@ -85,7 +85,7 @@ pub fn finetune(config: &Config, sac: &mut Sac, models: Option<&GaussianEnsemble
         buffer.push(&obs, &act, &rew, &next, &term, true);
         if let Some(models) = models.filter(|_| cfg.model_rollouts_per_episode > 0) {
             let starts = rehearsal::starts_for(task, &config.redm, models.members, cfg.model_rollouts_per_episode, device);
-            rehearsal::add_model_rollouts(task, sac, &mut buffer, models, &starts, config.redm.horizon, None);
+            rehearsal::add_model_rollouts(task, sac, &mut buffer, models, rehearsal::MemberDraw::PerTrajectory, &starts, config.redm.horizon, None);
         }
         for _ in 0..cfg.updates_per_step * len as usize {
             sac.update(&buffer);

@@ -21,7 +21,7 @@ use crate::dynamics::{DynamicsConfig, GaussianEnsemble};
 use crate::eval::{evaluate, ContextActor};
 use crate::gym::GymEnv;
 use crate::record;
-use crate::rehearsal::{self, OfflineGuide, Penalty, TrainState};
+use crate::rehearsal::{self, MemberDraw, OfflineGuide, Penalty, TrainState};
 use crate::rl::buffer::{Batch, ReplayBuffer};
 use crate::rl::sac::Sac;
 use crate::rl::td3bc::Td3Bc;
@@ -393,13 +393,16 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     let planner_fn = |s: &Tensor| planner.as_ref().map_or_else(|| s.zeros_like(), |p: &Td3Bc| p.act_noisy(s, cfg.planner_noise));
     let real = offline_buffer(&data, &t, device);
     let mut model_buf = ReplayBuffer::new(cfg.model_buffer, o, a, device);
+    // MOPO mixes its elites at every step (OfflineRL-Kit); MAPLE's and ReDM-o's context policy
+    // rolls each trajectory out in one candidate, the model it has to identify.
+    let draw = if cfg.algo == OfflineAlgo::Mopo { MemberDraw::PerStep } else { MemberDraw::PerTrajectory };
     let draw_starts = || t.obs.index_select(0, &Tensor::randint(t.obs.size()[0], [cfg.rollout_batch], (Kind::Int64, device)));
     if resume {
         // As many rollout batches as the lost buffer held (up to its capacity).
         let batches = done.min((cfg.model_buffer / (cfg.rollout_batch * cfg.horizon()).max(1)) as usize);
         tch::manual_seed(config.run.seed as i64 * 1_000_003 - 1);
         for _ in 0..batches {
-            rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.horizon(), Some(&penalty));
+            rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, draw, &draw_starts(), cfg.horizon(), Some(&penalty));
         }
     }
     let mut eval_env = GymEnv::for_task(task, config.run.param)?;
@@ -422,7 +425,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
             gen_seconds = gen.seconds;
         }
         let clock = Instant::now();
-        let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, &draw_starts(), cfg.horizon(), Some(&penalty));
+        let returns = rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, draw, &draw_starts(), cfg.horizon(), Some(&penalty));
         let rollout_seconds = clock.elapsed().as_secs_f64();
         let clock = Instant::now();
         let k = sac.context_len;

@@ -360,6 +360,19 @@ fn uniform_actions(task: Task, rows: i64, per_state: i64, min_scale: f64, device
     u * (j * min_scale.ln()).exp().unsqueeze(-1)
 }
 
+/// Which member of a stacked ensemble steps each rollout row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MemberDraw {
+    /// Trajectory b stays in member `b / per_model` for all H steps: ReDM's and MAPLE's candidate
+    /// sets, where the context policy identifies the one model its trajectory runs in.
+    PerTrajectory,
+    /// A uniformly drawn member at every step, as MOPO's rollouts (OfflineRL-Kit
+    /// `EnsembleDynamics.step`: `random_elite_idxs` per row and step). Drawn as a random
+    /// permutation of the rows over the members, so each row's member is uniform and independent
+    /// across steps while the batched forward keeps its `[members, per_model]` layout.
+    PerStep,
+}
+
 /// One batch of H-step rollouts in candidate models; time-major lists of `[B, ·]` tensors.
 /// Trajectory b runs in member `b / per_model` of the (stacked) models.
 struct Rollout {
@@ -406,7 +419,8 @@ impl Rollout {
 
 /// Rolls out `horizon` steps from `s0` ([members x per_model, o]). `noise[t]` ([B, o]), when
 /// given, are the models' standard-normal draws at step t (shared with other rollouts).
-fn rollout(models: &GaussianEnsemble, per_model: i64, who: Behaviour, task: Task, horizon: i64, s0: &Tensor, noise: Option<&[Tensor]>) -> Rollout {
+#[allow(clippy::too_many_arguments)]
+fn rollout(models: &GaussianEnsemble, per_model: i64, draw: MemberDraw, who: Behaviour, task: Task, horizon: i64, s0: &Tensor, noise: Option<&[Tensor]>) -> Rollout {
     tch::no_grad(|| {
         let device = s0.device();
         let m = models.members;
@@ -420,12 +434,18 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, who: Behaviour, task: Task
         let mut r = Rollout { obs: vec![], act: vec![], next_obs: vec![], y: vec![], model_log_prob: vec![], reward: vec![], terminal: vec![], alive: vec![], windows_after: vec![], final_action: Tensor::new() };
         for t in 0..horizon {
             let act = who.act(task, &s, &win, t as usize);
-            let (mean, logvar) = models.forward(&s.view([m, per_model, o]), &act.view([m, per_model, a]));
+            // Row i of the model batch is trajectory perm[i]; `back` restores trajectory order.
+            let perm = (draw == MemberDraw::PerStep).then(|| Tensor::randperm(n, (Kind::Int64, device)));
+            let to_model = |x: &Tensor| perm.as_ref().map_or_else(|| x.shallow_clone(), |p| x.index_select(0, p));
+            let back = |x: Tensor| perm.as_ref().map_or_else(|| x.shallow_clone(), |p| x.zeros_like().index_copy(0, p, &x));
+            let s_m = to_model(&s).view([m, per_model, o]);
+            let (mean, logvar) = models.forward(&s_m, &to_model(&act).view([m, per_model, a]));
             let log_std = &logvar * 0.5;
-            let eps = noise.map_or_else(|| mean.randn_like(), |z| z[t as usize].view([m, per_model, o]));
+            let eps = noise.map_or_else(|| mean.randn_like(), |z| to_model(&z[t as usize]).view([m, per_model, o]));
             let y = &mean + log_std.exp() * eps;
-            let lp = gaussian_log_prob(&y, &mean, &log_std).sum_dim_intlist(-1, false, Kind::Float).view([n]);
-            let s_next = task.clip_to_bounds(&(s.view([m, per_model, o]) + &y * &scale).view([n, o]));
+            let lp = back(gaussian_log_prob(&y, &mean, &log_std).sum_dim_intlist(-1, false, Kind::Float).view([n]));
+            let s_next = task.clip_to_bounds(&back((s_m + &y * &scale).view([n, o])));
+            let y = back(y.view([n, o]));
             let term = task.terminal(&s_next);
             let rew = task.reward(&s, &act, &s_next);
             if context_len > 0 {
@@ -434,7 +454,7 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, who: Behaviour, task: Task
             r.obs.push(s.shallow_clone());
             r.act.push(act);
             r.next_obs.push(s_next.shallow_clone());
-            r.y.push(y.view([n, o]));
+            r.y.push(y);
             r.model_log_prob.push(lp);
             r.reward.push(rew);
             r.terminal.push(term.shallow_clone());
@@ -648,7 +668,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
             Objective::Regret => (0..h).map(|_| Tensor::randn([n, o], (Kind::Float, device))).collect(),
             Objective::Eq3 => Vec::new(),
         };
-        let r = rollout(&model, n, Behaviour::Policy(sac), task, h, &s0, (!noise.is_empty()).then_some(&noise[..]));
+        let r = rollout(&model, n, MemberDraw::PerTrajectory, Behaviour::Policy(sac), task, h, &s0, (!noise.is_empty()).then_some(&noise[..]));
         let alive = Tensor::stack(&r.alive, 0);
         let live_n = f64::try_from(alive.sum(Kind::Float))?.max(1.0);
         let masked_mean = |t: &Tensor| f64::try_from((t * &alive).sum(Kind::Float)).unwrap_or(f64::NAN) / live_n;
@@ -665,7 +685,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
                 // one, an unbiased sample of their mean) stands for the planner.
                 let np = cfg.planner_trajectories;
                 let rep: Vec<Tensor> = noise.iter().map(|e| e.repeat_interleave_self_int(np, 0, None)).collect();
-                let random = rollout(&model, n * np, planner, task, h, &s0.repeat_interleave_self_int(np, 0, None), Some(&rep));
+                let random = rollout(&model, n * np, MemberDraw::PerTrajectory, planner, task, h, &s0.repeat_interleave_self_int(np, 0, None), Some(&rep));
                 let pick = cfg.eligibility.pick(&random.returns().view([n, np]));
                 let best = random.select(&(pick + Tensor::arange(n, (Kind::Int64, device)) * np));
                 let (pr, br) = (Tensor::stack(&r.reward, 0), Tensor::stack(&best.reward, 0));
@@ -766,14 +786,15 @@ impl Penalty<'_> {
 
 /// Rolls out the meta-policy for `horizon` steps from `starts` ([n, o]) in `candidates`
 /// (trajectories spread evenly over them, at least one each: with fewer starts than candidates
-/// the starts are reused in turn) and stores each one's steps before termination as an episode in
-/// `buffer`, rewards penalised by `penalty` if given.
-pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, starts: &Tensor, horizon: i64, penalty: Option<&Penalty>) -> CandidateReturns {
+/// the starts are reused in turn; each step's member drawn as `draw` says) and stores each one's
+/// steps before termination as an episode in `buffer`, rewards penalised by `penalty` if given.
+#[allow(clippy::too_many_arguments)]
+pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, candidates: &GaussianEnsemble, draw: MemberDraw, starts: &Tensor, horizon: i64, penalty: Option<&Penalty>) -> CandidateReturns {
     let m = candidates.members;
     let n = starts.size()[0];
     let per_model = (n / m).max(1);
     let starts = starts.index_select(0, &Tensor::arange(m * per_model, (Kind::Int64, starts.device())).remainder(n));
-    let r = rollout(candidates, per_model, Behaviour::Policy(sac), task, horizon, &starts, None);
+    let r = rollout(candidates, per_model, draw, Behaviour::Policy(sac), task, horizon, &starts, None);
     // [B, H, ·] per trajectory.
     let bt = |v: &Vec<Tensor>| Tensor::stack(v, 1);
     let (obs, act, next, mut rew, term, alive) = (bt(&r.obs), bt(&r.act), bt(&r.next_obs), bt(&r.reward), bt(&r.terminal).to_kind(Kind::Float), bt(&r.alive));
@@ -794,7 +815,8 @@ pub fn add_model_rollouts(task: Task, sac: &Sac, buffer: &mut ReplayBuffer, cand
     CandidateReturns { task: per_candidate(r.returns()), trained: per_candidate((rew * alive).sum_dim_intlist(1, false, Kind::Float)) }
 }
 
-/// Mean undiscounted return per candidate of the rollouts [`add_model_rollouts`] stored.
+/// Mean undiscounted return per candidate of the rollouts [`add_model_rollouts`] stored (with
+/// [`MemberDraw::PerStep`]: per group of trajectories that started in that member's share).
 pub struct CandidateReturns {
     /// With the task's reward.
     pub task: Vec<f64>,
@@ -809,7 +831,7 @@ pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut
     let mut stats = PolicyStats::default();
     for _ in 0..cfg.e_policy {
         let starts = starts_for(task, cfg, candidates.members, cfg.policy_rollouts, device);
-        stats.return_per_model = add_model_rollouts(task, sac, buffer, candidates, &starts, cfg.horizon, None).task;
+        stats.return_per_model = add_model_rollouts(task, sac, buffer, candidates, MemberDraw::PerTrajectory, &starts, cfg.horizon, None).task;
         for _ in 0..cfg.sac_updates_per_epoch {
             let st = sac.update(buffer);
             stats.critic_loss = st.critic_loss;
@@ -828,7 +850,7 @@ pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut
 pub fn returns_in_models(models: &GaussianEnsemble, sac: &Sac, task: Task, starts: &Tensor, steps: i64) -> Vec<f64> {
     let m = models.members;
     let n = starts.size()[0];
-    let r = rollout(models, n, Behaviour::Policy(sac), task, steps, &starts.repeat([m, 1]), None);
+    let r = rollout(models, n, MemberDraw::PerTrajectory, Behaviour::Policy(sac), task, steps, &starts.repeat([m, 1]), None);
     let total = (Tensor::stack(&r.reward, 1) * Tensor::stack(&r.alive, 1)).sum_dim_intlist(1, false, Kind::Float);
     Vec::try_from(total.view([m, n]).mean_dim(1, false, Kind::Float).to_kind(Kind::Double)).unwrap_or_default()
 }
@@ -1254,7 +1276,7 @@ mod tests {
         let sac = new_policy(&config, Device::Cpu).unwrap();
         let mut buf = ReplayBuffer::new(1000, 4, 1, Device::Cpu);
         let starts = Tensor::randn([3, 4], (Kind::Float, Device::Cpu)) * 0.01;
-        let returns = add_model_rollouts(task, &sac, &mut buf, &set, &starts, 2, None);
+        let returns = add_model_rollouts(task, &sac, &mut buf, &set, MemberDraw::PerTrajectory, &starts, 2, None);
         assert_eq!(returns.task.len(), 5);
         assert!(returns.task.iter().all(|r| r.is_finite()), "{:?}", returns.task);
         assert!(buf.len() >= 5, "one trajectory per candidate, got {} transitions", buf.len());
@@ -1263,12 +1285,51 @@ mod tests {
         assert_eq!(returns.trained, returns.task);
         let mut buf = ReplayBuffer::new(1000, 4, 1, Device::Cpu);
         let penalty = Penalty { ensemble: &set, coef: 0.5, max: f64::INFINITY, clip: None };
-        let returns = add_model_rollouts(task, &sac, &mut buf, &set, &starts, 2, Some(&penalty));
+        let returns = add_model_rollouts(task, &sac, &mut buf, &set, MemberDraw::PerTrajectory, &starts, 2, Some(&penalty));
         let (obs, act, rew, _, _) = buf.contents();
         let sum = |v: &[f64]| v.iter().sum::<f64>();
         assert!((sum(&returns.trained) - f64::try_from(rew.sum(Kind::Double)).unwrap()).abs() < 1e-4, "{:?} vs {rew:?}", returns.trained);
         let u = f64::try_from(penalty.uncertainty(&obs, &act).sum(Kind::Double)).unwrap();
         assert!(u > 0.0 && (sum(&returns.task) - 0.5 * u - sum(&returns.trained)).abs() < 1e-4, "{:?} {:?} {u}", returns.task, returns.trained);
+    }
+
+    /// Per trajectory, row b follows member b / per_model at every step; per step, every
+    /// transition is one member's (noise-free) prediction, and each group of rows is stepped by
+    /// both members.
+    #[test]
+    fn members_are_drawn_per_trajectory_or_per_step() {
+        let task = Task::InvertedPendulum;
+        let cfg = RedmConfig { model_gain: vec![30.0], ..RedmConfig::default() };
+        let models: Vec<GaussianEnsemble> = (0..2).map(|_| new_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
+        let set = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap();
+        let (n, per, h, o) = (64i64, 32i64, 6i64, 4i64);
+        let s0 = Tensor::randn([n, o], (Kind::Float, Device::Cpu)) * 0.02;
+        let actions: Vec<Tensor> = (0..=h).map(|_| Tensor::rand([n, 1], (Kind::Float, Device::Cpu)) * 6.0 - 3.0).collect();
+        let noise: Vec<Tensor> = (0..h).map(|_| Tensor::zeros([n, o], (Kind::Float, Device::Cpu))).collect();
+        // Member k's noise-free next state from every row: [2, n, o].
+        let predict = |s: &Tensor, a: &Tensor| {
+            let (mean, _) = set.forward(&Tensor::stack(&[s, s], 0), &Tensor::stack(&[a, a], 0));
+            task.clip_to_bounds(&(Tensor::stack(&[s, s], 0) + mean * set.delta_scale()))
+        };
+        let own = Tensor::arange(n, (Kind::Int64, Device::Cpu)).divide_scalar_mode(per, "floor");
+        for draw in [MemberDraw::PerTrajectory, MemberDraw::PerStep] {
+            let r = rollout(&set, per, draw, Behaviour::Given(&actions), task, h, &s0, Some(&noise));
+            let (mut foreign, mut live) = (0i64, 0i64);
+            for t in 0..h as usize {
+                let p = predict(&r.obs[t], &r.act[t]);
+                // [2, n]: does row b's s' equal member k's prediction?
+                let hit = (&p - r.next_obs[t].unsqueeze(0)).abs().amax(&[-1i64][..], false).le(1e-5);
+                let rows = r.alive[t].gt(0.5);
+                assert!(bool::try_from((hit.any_dim(0, false).logical_or(&rows.logical_not())).all()).unwrap(), "{draw:?} step {t}: a transition no member predicts");
+                let by_own = hit.gather(0, &own.unsqueeze(0), false).squeeze_dim(0);
+                foreign += i64::try_from(by_own.logical_not().logical_and(&rows).sum(Kind::Int64)).unwrap();
+                live += i64::try_from(rows.sum(Kind::Int64)).unwrap();
+            }
+            match draw {
+                MemberDraw::PerTrajectory => assert_eq!(foreign, 0, "a trajectory left its member"),
+                MemberDraw::PerStep => assert!(foreign > live / 4 && foreign < 3 * live / 4, "{foreign} of {live} transitions by the other member"),
+            }
+        }
     }
 
     #[test]
