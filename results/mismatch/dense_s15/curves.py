@@ -6,8 +6,9 @@ SAC updates (200 per epoch).
 Mode `s18`: session 18's halfcheetah-medium runs of every algorithm at 300 epochs (60k updates),
 epoch CSVs in ../s18_e300/ (AMD machine, data made again in session 17).
 
-Mode `s19`: session 19's hopper-random runs at today's defaults (20k updates), the mean over the
-seeds of each algorithm, epoch CSVs in ../s19_hopper_random/.
+Mode `s19`: session 19's hopper-random runs at today's defaults (20k updates), with session 20's
+seeds and MOPO with an elite drawn per step, the mean over the seeds of each algorithm, epoch CSVs
+in ../s19_hopper_random/.
 
 usage: python3 curves.py [halfcheetah|hopper|s18|s19]   (writes curves.png / curves_hopper.png
 beside it, ../s18_e300/curves.png for s18, ../s19_hopper_random/curves.png for s19; needs
@@ -32,7 +33,7 @@ if task == 's18':
 # Each run tag names one epoch CSV, or (s19) a glob over the seeds whose curves are averaged.
 files = lambda tag: [os.path.join(folder, f"{'hopper' if task == 'hopper' else 'hc'}_medium_{tag}.epoch.csv")]
 if task == 's19':
-    runs = [('redmo', 'ReDM-o'), ('maple', 'MAPLE'), ('mopo', 'MOPO (H 5)'), ('td3bc', 'TD3+BC')]
+    runs = [('redmo', 'ReDM-o'), ('maple', 'MAPLE'), ('mopo', 'MOPO (H 5)'), ('mopoperstep', 'MOPO (H 5), elite per step (session 20)'), ('td3bc', 'TD3+BC')]
     folder = os.path.join(here, '..', 's19_hopper_random')
     title, png = 'hopper-random (200k, redm collect), defaults, mean over seeds', os.path.join(folder, 'curves.png')
     files = lambda tag: sorted(glob.glob(os.path.join(folder, f'hopper_random_{tag}_s*.epoch.csv')))
