@@ -1264,14 +1264,19 @@ mod tests {
         assert!(bool::try_from(here.narrow(0, 2, 2).allclose(&plain.forward(&s, &(-&a)).0, 1e-5, 1e-5, false)).unwrap());
     }
 
+    /// `k` fresh candidates with mean-output gain `gain`, stacked into one rollout ensemble.
+    fn candidate_set(task: Task, gain: f64, k: usize) -> GaussianEnsemble {
+        let cfg = RedmConfig { model_gain: vec![gain], ..RedmConfig::default() };
+        let models: Vec<GaussianEnsemble> = (0..k).map(|_| new_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
+        GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap()
+    }
+
     /// Fewer starts than candidates (MAPLE's 14 elites plus generated ones against a small
     /// rollout batch): every candidate still gets a trajectory, the starts reused in turn.
     #[test]
     fn every_candidate_is_rolled_out_even_with_fewer_starts() {
         let task = Task::InvertedPendulum;
-        let cfg = RedmConfig { model_gain: vec![20.0], ..RedmConfig::default() };
-        let models: Vec<GaussianEnsemble> = (0..5).map(|_| new_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
-        let set = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap();
+        let set = candidate_set(task, 20.0, 5);
         let config = Config::shipped(task, &[]).unwrap();
         let sac = new_policy(&config, Device::Cpu).unwrap();
         let mut buf = ReplayBuffer::new(1000, 4, 1, Device::Cpu);
@@ -1299,9 +1304,7 @@ mod tests {
     #[test]
     fn members_are_drawn_per_trajectory_or_per_step() {
         let task = Task::InvertedPendulum;
-        let cfg = RedmConfig { model_gain: vec![30.0], ..RedmConfig::default() };
-        let models: Vec<GaussianEnsemble> = (0..2).map(|_| new_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
-        let set = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap();
+        let set = candidate_set(task, 30.0, 2);
         let (n, per, h, o) = (64i64, 32i64, 6i64, 4i64);
         let s0 = Tensor::randn([n, o], (Kind::Float, Device::Cpu)) * 0.02;
         let actions: Vec<Tensor> = (0..=h).map(|_| Tensor::rand([n, 1], (Kind::Float, Device::Cpu)) * 6.0 - 3.0).collect();
