@@ -435,17 +435,21 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, draw: MemberDraw, who: Beh
         for t in 0..horizon {
             let act = who.act(task, &s, &win, t as usize);
             // Row i of the model batch is trajectory perm[i]; `back` restores trajectory order.
-            let perm = (draw == MemberDraw::PerStep).then(|| Tensor::randperm(n, (Kind::Int64, device)));
-            let to_model = |x: &Tensor| perm.as_ref().map_or_else(|| x.shallow_clone(), |p| x.index_select(0, p));
-            let back = |x: Tensor| perm.as_ref().map_or_else(|| x.shallow_clone(), |p| x.zeros_like().index_copy(0, p, &x));
+            let perm = (draw == MemberDraw::PerStep).then(|| {
+                let p = Tensor::randperm(n, (Kind::Int64, device));
+                let inverse = p.argsort(0, false);
+                (p, inverse)
+            });
+            let to_model = |x: &Tensor| perm.as_ref().map_or_else(|| x.shallow_clone(), |(p, _)| x.index_select(0, p));
+            let back = |x: &Tensor| perm.as_ref().map_or_else(|| x.shallow_clone(), |(_, inv)| x.index_select(0, inv));
             let s_m = to_model(&s).view([m, per_model, o]);
             let (mean, logvar) = models.forward(&s_m, &to_model(&act).view([m, per_model, a]));
             let log_std = &logvar * 0.5;
             let eps = noise.map_or_else(|| mean.randn_like(), |z| to_model(&z[t as usize]).view([m, per_model, o]));
             let y = &mean + log_std.exp() * eps;
-            let lp = back(gaussian_log_prob(&y, &mean, &log_std).sum_dim_intlist(-1, false, Kind::Float).view([n]));
-            let s_next = task.clip_to_bounds(&back((s_m + &y * &scale).view([n, o])));
-            let y = back(y.view([n, o]));
+            let lp = back(&gaussian_log_prob(&y, &mean, &log_std).sum_dim_intlist(-1, false, Kind::Float).view([n]));
+            let s_next = task.clip_to_bounds(&back(&(s_m + &y * &scale).view([n, o])));
+            let y = back(&y.view([n, o]));
             let term = task.terminal(&s_next);
             let rew = task.reward(&s, &act, &s_next);
             if context_len > 0 {
