@@ -147,9 +147,13 @@ impl Config {
         Config::from_toml(text, &format!("config file {name}"), overrides)
     }
 
-    /// Parses TOML `text` (from `source`, for messages), applies `overrides` and validates.
+    /// Parses TOML `text` (from `source`, for messages) over the embedded default, applies
+    /// `overrides` and validates. Sections merge key by key into the default's, so a partial
+    /// `[redm.generator]` keeps ReDM's generator defaults rather than the plain PPO ones.
     pub fn from_toml(text: &str, source: &str, overrides: &[Override]) -> Result<Config> {
-        let mut table = text.parse::<toml::Table>().map_err(|e| anyhow!("{source}: invalid TOML: {e}"))?;
+        let given = text.parse::<toml::Table>().map_err(|e| anyhow!("{source}: invalid TOML: {e}"))?;
+        let mut table = toml::Table::try_from(Config::default()).context("serialising the embedded default config")?;
+        merge(&mut table, given);
         let source = source.to_string();
         let mut set_keys = Vec::new();
         for ov in overrides {
@@ -240,6 +244,18 @@ pub fn fnv1a_bytes(bytes: &[u8]) -> String {
     format!("{h:016x}")
 }
 
+/// `over` merged into `base`: tables recursively, any other value replaced.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 /// Applies one `a.b.c=value` override to `table`; returns the dotted key.
 fn apply_override(table: &mut toml::Table, ov: &Override) -> Result<String> {
     let origin = &ov.origin;
@@ -283,6 +299,21 @@ mod tests {
     fn shipped_default_config_is_the_embedded_default() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/default.toml");
         assert_eq!(Config::load(Some(&path), &[]).unwrap(), Config::default());
+    }
+
+    /// A partial nested section, in a file or by `--set`, changes only the keys it names: the
+    /// rest keep the parent's defaults (ReDM's generator is not plain PPO).
+    #[test]
+    fn partial_sections_keep_the_parents_defaults() {
+        let d = tempfile::tempdir().unwrap();
+        let file = write(d.path(), "[redm.generator]\nlr = 5e-4\n");
+        let c = Config::load(Some(&file), &[]).unwrap();
+        let want = PpoConfig { lr: 5e-4, ..Config::default().redm.generator };
+        assert_eq!(c.redm.generator, want);
+        let ov = Override { assignment: "redm.generator.normalize_reward=false".into(), origin: "--set".into() };
+        let c = Config::load(None, &[ov]).unwrap();
+        assert_eq!(c.redm.generator, PpoConfig { normalize_reward: false, ..Config::default().redm.generator });
+        assert_ne!(Config::default().redm.generator.update_epochs, PpoConfig::default().update_epochs, "the test needs a generator default that differs from PPO's");
     }
 
     #[test]

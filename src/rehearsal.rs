@@ -25,7 +25,7 @@ use crate::gym::GymEnv;
 use crate::nn::{gaussian_log_prob, Mlp};
 use crate::record;
 use crate::rl::buffer::ReplayBuffer;
-use crate::rl::ppo::{self, GaussianPolicy, PpoBatch, PpoConfig};
+use crate::rl::ppo::{self, GaussianPolicy, PpoBatch, PpoConfig, ReturnNormalizer};
 use crate::rl::sac::Sac;
 use crate::run::{MetricsWriter, RunDir};
 use crate::tasks::Task;
@@ -251,6 +251,11 @@ impl RedmConfig {
         }
         if self.e_total == 0 {
             bail!("key `redm.e_total`: expected at least 1 iteration");
+        }
+        // An online-only PPO key: refused rather than silently ignored.
+        let steps = PpoConfig::default().rollout_steps;
+        if self.generator.rollout_steps != steps {
+            bail!("key `redm.generator.rollout_steps`: generation rolls out `redm.generation_rollouts` trajectories of `redm.horizon` steps per epoch; set those instead (got {}, expected the unused default {steps})", self.generator.rollout_steps);
         }
         for (key, range) in [("model_gain", &self.model_gain), ("kinematic_dt_scale", &self.kinematic_dt_scale)] {
             match range[..] {
@@ -606,8 +611,17 @@ fn model_experience(r: &Rollout, reward: &Tensor, flag: f64, value: &Mlp, gcfg: 
     }
 }
 
-fn cat_batches(parts: &[PpoBatch]) -> PpoBatch {
-    let cat = |f: &dyn Fn(&PpoBatch) -> &Tensor| Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0);
+/// One PPO batch from rollouts with their per-step model rewards [H, B] and critic flags (see
+/// [`model_experience`]); with `norm`, the rewards are scaled by the running return scale after
+/// all of this epoch's returns are recorded, so every part of the batch shares one scale.
+fn experiences(parts: &[(&Rollout, Tensor, f64)], mut norm: Option<&mut ReturnNormalizer>, value: &Mlp, gcfg: &PpoConfig) -> PpoBatch {
+    if let Some(n) = norm.as_deref_mut() {
+        for (r, reward, _) in parts {
+            n.observe(reward, &Tensor::stack(&r.alive, 0));
+        }
+    }
+    let batches: Vec<PpoBatch> = parts.iter().map(|(r, reward, flag)| model_experience(r, &norm.as_deref().map_or_else(|| reward.shallow_clone(), |n| n.apply(reward)), *flag, value, gcfg)).collect();
+    let cat = |f: &dyn Fn(&PpoBatch) -> &Tensor| Tensor::cat(&batches.iter().map(f).collect::<Vec<_>>(), 0);
     PpoBatch { obs: cat(&|b| &b.obs), actions: cat(&|b| &b.actions), log_probs: cat(&|b| &b.log_probs), advantages: cat(&|b| &b.advantages), returns: cat(&|b| &b.returns), values: cat(&|b| &b.values) }
 }
 
@@ -665,7 +679,14 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
     };
     let n = cfg.generation_rollouts;
     let h = cfg.horizon;
+    // One return scale per candidate, as its critic is fresh (CleanRL's NormalizeReward).
+    let mut ret_norm = gcfg.normalize_reward.then(|| ReturnNormalizer::new(gcfg.gamma));
     for epoch in 0..cfg.e_model {
+        if gcfg.anneal_lr {
+            let lr = gcfg.lr * (1.0 - epoch as f64 / cfg.e_model as f64);
+            mopt.set_lr(lr);
+            vopt.set_lr(lr);
+        }
         let s0 = guide.map_or_else(|| initial_states(task, cfg, n, device), |g| g.starts(n));
         // Regret: every trajectory from a start shares the model's noise (common random numbers).
         let noise: Vec<Tensor> = match cfg.objective {
@@ -676,13 +697,12 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
         let alive = Tensor::stack(&r.alive, 0);
         let live_n = f64::try_from(alive.sum(Kind::Float))?.max(1.0);
         let masked_mean = |t: &Tensor| f64::try_from((t * &alive).sum(Kind::Float)).unwrap_or(f64::NAN) / live_n;
-        let mut parts = Vec::new();
-        let (rc_mean, re_mean, reward_mean) = match cfg.objective {
+        let (batch, rc_mean, re_mean, reward_mean) = match cfg.objective {
             Objective::Eq3 => {
                 let mr = model_reward(&model, &r, sac, planner, task, cfg);
                 let reward = -&mr.rc * f64::from(u8::from(use_rc)) + &mr.re * (cfg.lambda * f64::from(u8::from(use_re)));
-                parts.push(model_experience(&r, &reward, 0.0, &value, gcfg));
-                (masked_mean(&mr.rc), masked_mean(&mr.re), masked_mean(&reward))
+                let reward_mean = masked_mean(&reward);
+                (experiences(&[(&r, reward, 0.0)], ret_norm.as_mut(), &value, gcfg), masked_mean(&mr.rc), masked_mean(&mr.re), reward_mean)
             }
             Objective::Regret => {
                 // N uniform-random trajectories from each start; the best (or a uniformly drawn
@@ -693,17 +713,17 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
                 let pick = cfg.eligibility.pick(&random.returns().view([n, np]));
                 let best = random.select(&(pick + Tensor::arange(n, (Kind::Int64, device)) * np));
                 let (pr, br) = (Tensor::stack(&r.reward, 0), Tensor::stack(&best.reward, 0));
+                let mut parts = Vec::new();
                 if use_rc {
-                    parts.push(model_experience(&r, &-&pr, 0.0, &value, gcfg));
+                    parts.push((&r, -pr, 0.0));
                 }
                 if use_re {
-                    parts.push(model_experience(&best, &(&br * cfg.lambda), 1.0, &value, gcfg));
+                    parts.push((&best, br * cfg.lambda, 1.0));
                 }
                 let (p_ret, b_ret) = (f64::try_from(r.returns().mean(Kind::Float))?, f64::try_from(best.returns().mean(Kind::Float))?);
-                (p_ret, b_ret, cfg.lambda * b_ret - p_ret)
+                (experiences(&parts, ret_norm.as_mut(), &value, gcfg), p_ret, b_ret, cfg.lambda * b_ret - p_ret)
             }
         };
-        let batch = cat_batches(&parts);
         let value_fn = |x: &Tensor| value.forward(x);
         // Eq. 4: α* (generation objective) - log-likelihood of a data minibatch under the model.
         let nll = |g: &OfflineGuide| {
@@ -1033,7 +1053,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         let mut rec = record! {
             "iteration" => k + 1, "models" => models.len(),
             "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean,
-            "policy_reward_in_new_model" => gen.policy_reward_in_model, "gen_policy_loss" => gen.ppo.policy_loss, "gen_value_loss" => gen.ppo.value_loss,
+            "policy_reward_in_new_model" => gen.policy_reward_in_model, "gen_policy_loss" => gen.ppo.policy_loss, "gen_value_loss" => gen.ppo.value_loss, "gen_explained_var" => gen.ppo.explained_variance,
             "gen_approx_kl" => gen.ppo.approx_kl, "gen_seconds" => gen.seconds,
             "model_return_mean" => mean(&pol.return_per_model), "model_return_min" => pol.return_per_model.iter().copied().fold(f64::INFINITY, f64::min),
             "model_return_max" => pol.return_per_model.iter().copied().fold(f64::NEG_INFINITY, f64::max),

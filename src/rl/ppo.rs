@@ -40,10 +40,12 @@ pub struct PpoConfig {
     /// Stop the epochs of an update once the approximate KL exceeds this (None: never).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_kl: Option<f64>,
-    /// Online training: environment steps per rollout, and observation / reward normalisation
-    /// (CleanRL's NormalizeObservation / NormalizeReward wrappers, clipped at ±10).
+    /// Online training only: environment steps per rollout, and observation normalisation
+    /// (CleanRL's NormalizeObservation, clipped at ±10).
     pub rollout_steps: i64,
     pub normalize_obs: bool,
+    /// Reward scaling by the running std of the discounted return ([`ReturnNormalizer`]), online
+    /// and in candidate-model generation.
     pub normalize_reward: bool,
 }
 
@@ -152,7 +154,17 @@ pub struct PpoStats {
     pub entropy: f64,
     pub approx_kl: f64,
     pub clip_frac: f64,
+    /// 1 - Var(returns - values) / Var(returns) of the batch's value estimates (CleanRL's
+    /// `explained_variance`): near 1 when the critic tracks the returns, ≤ 0 when it does not.
+    pub explained_variance: f64,
     pub epochs: usize,
+}
+
+/// 1 - Var(y - ŷ) / Var(y) (NaN when y is constant).
+fn explained_variance(y: &Tensor, pred: &Tensor) -> f64 {
+    let var = f64::try_from(y.var(false)).unwrap_or(f64::NAN);
+    let resid = f64::try_from((y - pred).var(false)).unwrap_or(f64::NAN);
+    if var > 0.0 { 1.0 - resid / var } else { f64::NAN }
 }
 
 /// Scales all gradients so their global L2 norm is at most `max`; returns the norm before.
@@ -192,7 +204,7 @@ pub fn update(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, op
 pub fn update_regularised(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, opts: &mut [&mut nn::Optimizer], params: &[Tensor], b: &PpoBatch, cfg: &PpoConfig, reg: Option<&Regulariser>) -> PpoStats {
     let n = b.obs.size()[0];
     let mb = (n / cfg.minibatches).max(1);
-    let mut stats = PpoStats::default();
+    let mut stats = PpoStats { explained_variance: explained_variance(&b.returns, &b.values), ..PpoStats::default() };
     let (mut count, mut kl_sum, mut clip_sum) = (0.0, 0.0, 0.0);
     for epoch in 0..cfg.update_epochs {
         let perm = Tensor::randperm(n, (Kind::Int64, b.obs.device()));
@@ -271,20 +283,91 @@ impl RunningMeanStd {
         RunningMeanStd { mean: vec![0.0; dim], var: vec![1.0; dim], count: 1e-4 }
     }
 
+    /// One sample.
     pub fn update(&mut self, x: &[f64]) {
-        let total = self.count + 1.0;
-        for i in 0..x.len() {
-            let delta = x[i] - self.mean[i];
-            let new_mean = self.mean[i] + delta / total;
-            let m2 = self.var[i] * self.count + delta * delta * self.count / total;
-            self.mean[i] = new_mean;
-            self.var[i] = m2 / total;
+        for (i, &v) in x.iter().enumerate() {
+            self.merge(i, v, 0.0, 1.0);
         }
-        self.count = total;
+        self.count += 1.0;
+    }
+
+    /// A batch given by its moments (gymnasium's `update_from_moments`), for dimension 0.
+    pub fn update_from_moments(&mut self, mean: f64, var: f64, count: f64) {
+        self.merge(0, mean, var, count);
+        self.count += count;
+    }
+
+    /// Chan et al.'s parallel merge of (mean, var, count) into dimension `i` (count not advanced).
+    fn merge(&mut self, i: usize, mean: f64, var: f64, count: f64) {
+        let total = self.count + count;
+        let delta = mean - self.mean[i];
+        let m2 = self.var[i] * self.count + var * count + delta * delta * self.count * count / total;
+        self.mean[i] += delta * count / total;
+        self.var[i] = m2 / total;
     }
 
     pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
         x.iter().enumerate().map(|(i, &v)| (((v as f64 - self.mean[i]) / (self.var[i] + 1e-8).sqrt()).clamp(-10.0, 10.0)) as f32).collect()
+    }
+}
+
+/// Reward scaling by the running standard deviation of the discounted return (gymnasium's
+/// `NormalizeReward` followed by CleanRL's clip to ±10): keeps the value targets, and with them
+/// the value loss's share of the global gradient norm, near unit scale whatever the reward's.
+/// Online PPO feeds it one step at a time; model generation (paper Algorithm 2) a batch of
+/// fresh H-step trajectories at once.
+#[derive(Clone, Debug)]
+pub struct ReturnNormalizer {
+    gamma: f64,
+    rms: RunningMeanStd,
+    /// Online: the discounted return of the episode in progress.
+    running: f64,
+}
+
+impl ReturnNormalizer {
+    pub fn new(gamma: f64) -> ReturnNormalizer {
+        ReturnNormalizer { gamma, rms: RunningMeanStd::new(1), running: 0.0 }
+    }
+
+    /// The scale applied to rewards: 1 / sqrt(var(G) + 1e-8).
+    pub fn scale(&self) -> f64 {
+        1.0 / (self.rms.var[0] + 1e-8).sqrt()
+    }
+
+    /// Online: records one step's reward (the episode ends after it when `done`) and returns it
+    /// scaled.
+    pub fn step(&mut self, reward: f64, done: bool) -> f64 {
+        self.running = self.running * self.gamma + reward;
+        self.rms.update(&[self.running]);
+        if done {
+            self.running = 0.0;
+        }
+        (reward * self.scale()).clamp(-10.0, 10.0)
+    }
+
+    /// Batch: records the returns so far, G_t = r_t + γ G_{t-1}, of trajectories that all start
+    /// at t = 0, for the steps where `alive` [H, B] is 1 (`rewards` [H, B]).
+    pub fn observe(&mut self, rewards: &Tensor, alive: &Tensor) {
+        tch::no_grad(|| {
+            let mut g = rewards.get(0).zeros_like();
+            let mut returns = Vec::with_capacity(rewards.size()[0] as usize);
+            for t in 0..rewards.size()[0] {
+                g = rewards.get(t) + g * self.gamma;
+                returns.push(g.shallow_clone());
+            }
+            let keep = alive.gt(0.5);
+            let g = Tensor::stack(&returns, 0).masked_select(&keep).to_kind(Kind::Double);
+            let n = g.size()[0];
+            if n > 0 {
+                let (mean, var) = (f64::try_from(g.mean(Kind::Double)).unwrap_or(0.0), f64::try_from(g.var(false)).unwrap_or(0.0));
+                self.rms.update_from_moments(mean, var, n as f64);
+            }
+        })
+    }
+
+    /// Batch: `rewards` scaled as [`Self::step`] scales them.
+    pub fn apply(&self, rewards: &Tensor) -> Tensor {
+        (rewards * self.scale()).clamp(-10.0, 10.0)
     }
 }
 
@@ -319,8 +402,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &PpoConfig, run: &RunDir) -> Result<
     let params: Vec<Tensor> = vs.trainable_variables();
     let mut metrics = run.metrics()?;
     let mut obs_rms = RunningMeanStd::new(o as usize);
-    let mut ret_rms = RunningMeanStd::new(1);
-    let mut disc_return = 0.0;
+    let mut ret_norm = ReturnNormalizer::new(cfg.gamma);
     let bound = task.action_bound();
     let t_len = cfg.rollout_steps;
     let iterations = (total_steps / t_len).max(1);
@@ -356,15 +438,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &PpoConfig, run: &RunDir) -> Result<
             report.env_steps += 1;
             ep_ret += step.reward;
             ep_len += 1;
-            let mut r = step.reward;
-            if cfg.normalize_reward {
-                disc_return = disc_return * cfg.gamma + step.reward;
-                ret_rms.update(&[disc_return]);
-                r = (r / (ret_rms.var[0] + 1e-8).sqrt()).clamp(-10.0, 10.0);
-                if step.done() {
-                    disc_return = 0.0;
-                }
-            }
+            let r = if cfg.normalize_reward { ret_norm.step(step.reward, step.done()) } else { step.reward };
             if cfg.normalize_obs {
                 obs_rms.update(&step.obs.iter().map(|&x| x as f64).collect::<Vec<_>>());
             }
@@ -455,6 +529,35 @@ mod tests {
         }
         let ret: Vec<f32> = Vec::try_from(ret.view([-1])).unwrap();
         assert!((ret[0] as f64 - (a0 + v[0])).abs() < 1e-5);
+    }
+
+    /// A batch of trajectories recorded at once gives the same return statistics as the online
+    /// normaliser fed the same episodes step by step (Chan's merge is exact), and those are the
+    /// population moments of the discounted returns so far, computed by hand.
+    #[test]
+    fn return_normalizer_batch_matches_online_and_hand_moments() {
+        let gamma = 0.5;
+        // [H = 3, B = 2]; trajectory 1 terminates at step 1, so its step 2 is not recorded.
+        let rewards = Tensor::from_slice(&[1.0f32, 4.0, 2.0, -2.0, 3.0, 100.0]).view([3, 2]);
+        let alive = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 1.0, 1.0, 0.0]).view([3, 2]);
+        let mut batch = ReturnNormalizer::new(gamma);
+        batch.observe(&rewards, &alive);
+        let mut online = ReturnNormalizer::new(gamma);
+        for (r, done) in [(1.0, false), (2.0, false), (3.0, true), (4.0, false), (-2.0, true)] {
+            online.step(r, done);
+        }
+        // G: trajectory 0: 1, 2.5, 4.25; trajectory 1: 4, 0.
+        let g = [1.0, 2.5, 4.25, 4.0, 0.0];
+        let mean = g.iter().sum::<f64>() / 5.0;
+        let var = g.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 5.0;
+        assert!((batch.scale() - online.scale()).abs() < 1e-9, "{} vs {}", batch.scale(), online.scale());
+        assert!((batch.scale() - 1.0 / var.sqrt()).abs() < 1e-4, "{} vs {}", batch.scale(), 1.0 / var.sqrt());
+        let scaled: Vec<f32> = Vec::try_from(batch.apply(&rewards).view([-1])).unwrap();
+        let k = batch.scale();
+        for (got, r) in scaled.iter().zip([1.0, 4.0, 2.0, -2.0, 3.0, 100.0]) {
+            assert!((*got as f64 - (r * k).clamp(-10.0, 10.0)).abs() < 1e-5, "{got} vs {r} x {k}");
+        }
+        assert_eq!(scaled[5], 10.0, "clipped at 10");
     }
 
     #[test]
