@@ -1,0 +1,43 @@
+"""Mean ± SE over seeds per parameter, scaled vs raw generation rewards, one panel per zero-data
+setting of runs.csv, with the random policy's mean as a dashed line.
+
+    python3 plot.py runs.csv figure.png
+"""
+import collections
+import csv
+import statistics as st
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+RANDOM = {  # same evaluation episodes as the runs (README)
+    "mountain-car": {2.0: -33.1, 2.5: -33.1, 3.0: -33.1, 3.5: -33.1, 4.0: -22.9},
+    "inverted-pendulum": {0.5: 5.7, 0.8: 5.3, 1.0: 5.7, 1.2: 6.4, 1.5: 5.6},
+}
+rows = list(csv.DictReader(open(sys.argv[1])))
+by = collections.defaultdict(lambda: collections.defaultdict(list))
+for r in rows:
+    if r["setting"].startswith(tuple(RANDOM)):
+        by[(r["setting"], r["variant"])][float(r["param"])].append(float(r["return"]))
+settings = sorted({s for s, _ in by})
+fig, axes = plt.subplots(1, len(settings), figsize=(5.5 * len(settings), 4))
+for ax, s in zip(axes, settings):
+    for v, colour in (("norm", "tab:blue"), ("raw", "tab:gray")):
+        d = by.get((s, v))
+        if not d:
+            continue
+        ps = sorted(d)
+        m = [st.mean(d[p]) for p in ps]
+        se = [st.stdev(d[p]) / len(d[p]) ** 0.5 if len(d[p]) > 1 else 0 for p in ps]
+        ax.errorbar(ps, m, yerr=se, marker="o", capsize=3, color=colour, label=f"{'scaled' if v == 'norm' else 'raw'} (n = {len(d[ps[0]])})")
+    task = next(t for t in RANDOM if s.startswith(t))
+    ax.plot(sorted(RANDOM[task]), [RANDOM[task][p] for p in sorted(RANDOM[task])], "k--", label="random")
+    ax.set_title(s, fontsize=9)
+    ax.set_xlabel("coef" if task == "mountain-car" else "gravity scale")
+    ax.set_ylabel("final real return (mean ± SE over seeds)")
+    ax.legend(fontsize=8)
+fig.tight_layout()
+fig.savefig(sys.argv[2], dpi=120)
