@@ -325,6 +325,9 @@ pub struct ReturnNormalizer {
 }
 
 impl ReturnNormalizer {
+    /// CleanRL's clip of the scaled reward.
+    const CLIP: f64 = 10.0;
+
     pub fn new(gamma: f64) -> ReturnNormalizer {
         ReturnNormalizer { gamma, rms: RunningMeanStd::new(1), running: 0.0 }
     }
@@ -342,7 +345,7 @@ impl ReturnNormalizer {
         if done {
             self.running = 0.0;
         }
-        (reward * self.scale()).clamp(-10.0, 10.0)
+        (reward * self.scale()).clamp(-Self::CLIP, Self::CLIP)
     }
 
     /// Batch: records the returns so far, G_t = r_t + γ G_{t-1}, of trajectories that all start
@@ -367,7 +370,7 @@ impl ReturnNormalizer {
 
     /// Batch: `rewards` scaled as [`Self::step`] scales them.
     pub fn apply(&self, rewards: &Tensor) -> Tensor {
-        (rewards * self.scale()).clamp(-10.0, 10.0)
+        (rewards * self.scale()).clamp(-Self::CLIP, Self::CLIP)
     }
 }
 
