@@ -390,8 +390,8 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     exp_cfg.run.task = tasks[0];
     exp_cfg.run.seed = args.seeds[0];
     let exp = RunDir::create(&exp_cfg, "experiment-zero-data")?;
-    let mut csv = String::from("task,param,redm_mean,redm_std,random_mean,random_std,expert,relative,beats_random_2se,seeds\n");
-    let mut md = String::from("| task | parameter | ReDM | random | expert (SAC online) | relative score | ReDM > random + 2 SE |\n|---|---|---|---|---|---|---|\n");
+    let mut csv = String::from("task,param,redm_mean,redm_std,random_mean,random_std,expert,relative,beats_random_2se,seeds_above_random,seeds,redm_per_seed\n");
+    let mut md = String::from("| task | parameter | ReDM | random | expert (SAC online) | relative score | ReDM > random + 2 SE | seeds above random | ReDM per seed |\n|---|---|---|---|---|---|---|---|---|\n");
     let (mut fig1, mut fig2, mut fig11) = (vec![], vec![], vec![]);
     let mut runs_md = String::from("| task | seed | training wall time (s) | peak RSS so far (MiB) |\n|---|---|---|---|\n");
     let start = Instant::now();
@@ -437,8 +437,12 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
             let rel = (rm - qm) / (expert - qm);
             let k = (args.seeds.len() as f64).sqrt();
             let beats = rm - qm > 2.0 * ((rs / k).powi(2) + (qs / k).powi(2)).sqrt();
-            csv += &format!("{},{param},{rm},{rs},{qm},{qs},{expert},{rel},{beats},{}\n", task.name(), args.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(";"));
-            md += &format!("| {task} | {} = {param} | {rm:.1} ± {rs:.1} | {qm:.1} ± {qs:.1} | {expert:.1} | {rel:.2} | {} |\n", p.name, if beats { "yes" } else { "no" });
+            // Paired by seed (both evaluated on the episodes of seed + 20000): a heavy-tailed
+            // spread over seeds can fail the 2-SE test on the mean while every seed is above.
+            let above = redm[i].iter().zip(&randoms).filter(|(r, q)| r > q).count();
+            let per_seed = |sep: &str| redm[i].iter().map(|r| format!("{r:.1}")).collect::<Vec<_>>().join(sep);
+            csv += &format!("{},{param},{rm},{rs},{qm},{qs},{expert},{rel},{beats},{above},{},{}\n", task.name(), args.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(";"), per_seed(";"));
+            md += &format!("| {task} | {} = {param} | {rm:.1} ± {rs:.1} | {qm:.1} ± {qs:.1} | {expert:.1} | {rel:.2} | {} | {above}/{} | {} |\n", p.name, if beats { "yes" } else { "no" }, args.seeds.len(), per_seed(" / "));
             rel_series.push(rel);
         }
         fig1.push(json!({"label": task.name(), "x": (1..=p.paper_values.len()).collect::<Vec<_>>(), "y": rel_series}));

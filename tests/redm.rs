@@ -266,6 +266,13 @@ fn quick_zero_data_experiment_writes_table_and_figures() {
     let exp = &exp[0];
     let csv = std::fs::read_to_string(exp.join("zero_data.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 5, "{csv}");
+    // With one seed the paired count is whether that seed's return is above its random episodes'.
+    for l in csv.lines().skip(1) {
+        let c: Vec<&str> = l.split(',').collect();
+        let (redm, random, above, per_seed) = (c[2].parse::<f64>().unwrap(), c[4].parse::<f64>().unwrap(), c[9], c[11]);
+        assert_eq!(above, if redm > random { "1" } else { "0" }, "{l}");
+        assert!((per_seed.parse::<f64>().unwrap() - redm).abs() < 0.05, "{l}");
+    }
     for f in ["summary.md", "plots/figure1_relative_performance.png", "plots/figure2_min_model_error.png", "plots/figure11_learning_curves.png"] {
         assert!(exp.join(f).exists(), "{f} missing");
     }
