@@ -1,5 +1,7 @@
 """Tables of results/generator_reward_scaling/runs.csv: per variant and parameter, mean ± std over
-seeds, the per-seed values, and paired differences (norm - raw) where both variants ran a seed.
+seeds, the per-seed values, paired differences (norm - raw) where both variants ran a seed, and,
+where the random policy was evaluated on the same episodes (variant "random"), whether a variant's
+mean is above random + 2 SE and how many seeds are above their random episodes.
 
     python3 tabulate.py runs.csv > tables.md
 """
@@ -18,8 +20,31 @@ def ms(xs):
     return f"{st.mean(xs):.1f} ± {st.stdev(xs):.1f}" if len(xs) > 1 else f"{xs[0]:.1f}"
 
 
+def vs_random(setting, variants, params):
+    rnd = by.get((setting, "random"))
+    if not rnd:
+        return
+    print("| parameter | random | " + " | ".join(f"{v} > random + 2 SE | {v}: seeds above random" for v in variants) + " |")
+    print("|---" * (2 + 2 * len(variants)) + "|")
+    for p in params:
+        q = rnd.get(p, {})
+        line = f"| {p:g} | {ms(list(q.values()))} |"
+        for v in variants:
+            d = by[(setting, v)].get(p, {})
+            common = sorted(set(d) & set(q))
+            if len(common) < 2:
+                line += " — | — |"
+                continue
+            a, b = [d[s] for s in common], [q[s] for s in common]
+            se = ((st.stdev(a) ** 2 + st.stdev(b) ** 2) / len(common)) ** 0.5
+            beats = st.mean(a) - st.mean(b) > 2 * se
+            line += f" {'yes' if beats else 'no'} | {sum(x > y for x, y in zip(a, b))}/{len(common)} |"
+        print(line)
+    print()
+
+
 for setting in sorted({s for s, _ in by}):
-    variants = sorted(v for s, v in by if s == setting)
+    variants = sorted(v for s, v in by if s == setting and v != "random")
     params = sorted({p for v in variants for p in by[(setting, v)]})
     print(f"### {setting}\n")
     print("| parameter | " + " | ".join(f"{v}: mean ± std (n)" for v in variants) + (" | norm − raw, paired (n) |" if {"norm", "raw"} <= set(variants) else " |"))
@@ -41,3 +66,4 @@ for setting in sorted({s for s, _ in by}):
         seeds = sorted({s for d in by[(setting, v)].values() for s in d})
         print(f"- {v}, per seed (parameters {', '.join(f'{p:g}' for p in params)}): " + "; ".join(f"seed {s}: " + " / ".join(f"{by[(setting, v)][p][s]:.1f}" if s in by[(setting, v)].get(p, {}) else "—" for p in params) for s in seeds))
     print()
+    vs_random(setting, variants, params)
