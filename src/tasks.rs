@@ -306,7 +306,7 @@ impl Task {
     /// every real observation does (Acrobot: θ = 0 is hanging down). [n, obs_dim] float32.
     pub fn initial_states(self, n: i64, scale: &Tensor, device: Device) -> Tensor {
         let z = Tensor::randn([n, self.obs_dim() as i64], (Kind::Float, device));
-        let s = self.clip_to_bounds(&(self.clip_to_bounds(&z) * scale));
+        let s = self.clip_to_bounds(&(&z * scale));
         let angles: Vec<(usize, usize)> = self.kinematics().into_iter().filter_map(|l| if let Link::Angle { cos, sin, .. } = l { Some((cos, sin)) } else { None }).collect();
         if angles.is_empty() {
             return s;
@@ -414,6 +414,22 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The draw is N(0, scale²) before the clip to the bounds: sessions 1–21 clipped z ~ N(0, 1) to
+    /// the bounds first, so MountainCar's [0.5, 0.03] gave v within ±0.0021 and a point mass at x = 0.3.
+    #[test]
+    fn initial_states_have_the_configured_std_before_clipping() {
+        let t = Task::MountainCar;
+        let s = t.initial_states(20_000, &Tensor::from_slice(&[0.5f32, 0.03]), Device::Cpu);
+        let (x, v) = (s.select(1, 0), s.select(1, 1));
+        let v_std = v.std(false).double_value(&[]);
+        assert!((v_std - 0.03).abs() < 0.001, "v std {v_std}");
+        // x ~ N(0, 0.5²) clipped to [-1.2, 0.6]: ~11.5 % at the upper bound, none in between at 0.3.
+        let at = |c: f64| f64::try_from(x.eq(c).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+        assert!((at(0.6) - 0.115).abs() < 0.01 && at(0.3) < 0.001, "{} {}", at(0.6), at(0.3));
+        let x_std = x.std(false).double_value(&[]);
+        assert!(x_std > 0.4, "x std {x_std}");
     }
 
     #[test]
