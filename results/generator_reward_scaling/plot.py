@@ -1,5 +1,5 @@
 """Mean ± SE over seeds per parameter, scaled vs raw generation rewards, one panel per zero-data
-setting of runs.csv, with the random policy's mean as a dashed line.
+setting of runs.csv, with the random policy's mean on the same episodes (variant "random") as a dashed line.
 
     python3 plot.py runs.csv figure.png
 """
@@ -7,20 +7,18 @@ import collections
 import csv
 import statistics as st
 import sys
+import textwrap
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-RANDOM = {  # same evaluation episodes as the runs (README)
-    "mountain-car": {2.0: -33.1, 2.5: -33.1, 3.0: -33.1, 3.5: -33.1, 4.0: -22.9},
-    "inverted-pendulum": {0.5: 5.7, 0.8: 5.3, 1.0: 5.7, 1.2: 6.4, 1.5: 5.6},
-}
+TASKS = ("mountain-car", "inverted-pendulum")
 rows = list(csv.DictReader(open(sys.argv[1])))
 by = collections.defaultdict(lambda: collections.defaultdict(list))
 for r in rows:
-    if r["setting"].startswith(tuple(RANDOM)):
+    if r["setting"].startswith(TASKS):
         by[(r["setting"], r["variant"])][float(r["param"])].append(float(r["return"]))
 settings = sorted({s for s, _ in by})
 fig, axes = plt.subplots(1, len(settings), figsize=(5.5 * len(settings), 4))
@@ -33,9 +31,10 @@ for ax, s in zip(axes, settings):
         m = [st.mean(d[p]) for p in ps]
         se = [st.stdev(d[p]) / len(d[p]) ** 0.5 if len(d[p]) > 1 else 0 for p in ps]
         ax.errorbar(ps, m, yerr=se, marker="o", capsize=3, color=colour, label=f"{'scaled' if v == 'norm' else 'raw'} (n = {len(d[ps[0]])})")
-    task = next(t for t in RANDOM if s.startswith(t))
-    ax.plot(sorted(RANDOM[task]), [RANDOM[task][p] for p in sorted(RANDOM[task])], "k--", label="random")
-    ax.set_title(s, fontsize=9)
+    task = next(t for t in TASKS if s.startswith(t))
+    rnd = by.get((s, "random"), {})
+    ax.plot(sorted(rnd), [st.mean(rnd[p]) for p in sorted(rnd)], "k--", label="random (same episodes)")
+    ax.set_title(textwrap.fill(s, 60), fontsize=8)
     ax.set_xlabel("coef" if task == "mountain-car" else "gravity scale")
     ax.set_ylabel("final real return (mean ± SE over seeds)")
     ax.legend(fontsize=8)
