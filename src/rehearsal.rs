@@ -576,6 +576,9 @@ pub struct GenerationStats {
     pub ppo: ppo::PpoStats,
     /// ReDM-o: epochs the supervised pre-fit ran (Algorithm 5 line 2) before early stopping.
     pub pretrain_epochs: usize,
+    /// With `normalize_reward`: the fraction of live steps whose scaled reward hit the ±10 clip,
+    /// averaged over the E_model epochs.
+    pub reward_clip_fraction: f64,
     pub seconds: f64,
 }
 
@@ -613,16 +616,21 @@ fn model_experience(r: &Rollout, reward: &Tensor, flag: f64, value: &Mlp, gcfg: 
 
 /// One PPO batch from rollouts with their per-step model rewards [H, B] and critic flags (see
 /// [`model_experience`]); with `norm`, the rewards are scaled by the running return scale after
-/// all of this epoch's returns are recorded, so every part of the batch shares one scale.
-fn experiences(parts: &[(&Rollout, Tensor, f64)], mut norm: Option<&mut ReturnNormalizer>, value: &Mlp, gcfg: &PpoConfig) -> PpoBatch {
+/// all of this epoch's returns are recorded, so every part of the batch shares one scale. Also
+/// returns the fraction of live steps the scaling clips (0 without `norm`).
+fn experiences(parts: &[(&Rollout, Tensor, f64)], mut norm: Option<&mut ReturnNormalizer>, value: &Mlp, gcfg: &PpoConfig) -> (PpoBatch, f64) {
     if let Some(n) = norm.as_deref_mut() {
         for (r, reward, _) in parts {
             n.observe(reward, &Tensor::stack(&r.alive, 0));
         }
     }
+    let clipped = norm.as_deref().map_or(0.0, |n| {
+        let fractions: Vec<f64> = parts.iter().map(|(r, reward, _)| n.clipped_fraction(reward, &Tensor::stack(&r.alive, 0))).collect();
+        fractions.iter().sum::<f64>() / fractions.len().max(1) as f64
+    });
     let batches: Vec<PpoBatch> = parts.iter().map(|(r, reward, flag)| model_experience(r, &norm.as_deref().map_or_else(|| reward.shallow_clone(), |n| n.apply(reward)), *flag, value, gcfg)).collect();
     let cat = |f: &dyn Fn(&PpoBatch) -> &Tensor| Tensor::cat(&batches.iter().map(f).collect::<Vec<_>>(), 0);
-    PpoBatch { obs: cat(&|b| &b.obs), actions: cat(&|b| &b.actions), log_probs: cat(&|b| &b.log_probs), advantages: cat(&|b| &b.advantages), returns: cat(&|b| &b.returns), values: cat(&|b| &b.values) }
+    (PpoBatch { obs: cat(&|b| &b.obs), actions: cat(&|b| &b.actions), log_probs: cat(&|b| &b.log_probs), advantages: cat(&|b| &b.advantages), returns: cat(&|b| &b.returns), values: cat(&|b| &b.values) }, clipped)
 }
 
 /// What Algorithm 5 (ReDM-o, paper Section 3.4 and Appendix B) adds to Algorithm 2.
@@ -697,7 +705,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
         let alive = Tensor::stack(&r.alive, 0);
         let live_n = f64::try_from(alive.sum(Kind::Float))?.max(1.0);
         let masked_mean = |t: &Tensor| f64::try_from((t * &alive).sum(Kind::Float)).unwrap_or(f64::NAN) / live_n;
-        let (batch, rc_mean, re_mean, reward_mean) = match cfg.objective {
+        let ((batch, clipped), rc_mean, re_mean, reward_mean) = match cfg.objective {
             Objective::Eq3 => {
                 let mr = model_reward(&model, &r, sac, planner, task, cfg);
                 let reward = -&mr.rc * f64::from(u8::from(use_rc)) + &mr.re * (cfg.lambda * f64::from(u8::from(use_re)));
@@ -734,6 +742,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
         let aux = || guide.map_or_else(|| Tensor::zeros([], (Kind::Float, device)), nll);
         let reg = guide.map(|g| ppo::Regulariser { pg_weight: g.alpha_star, aux: &aux });
         let st = ppo::update_regularised(&model as &dyn GaussianPolicy, &value_fn, &mut [&mut mopt, &mut vopt], &params, &batch, gcfg, reg.as_ref());
+        stats.reward_clip_fraction += clipped / cfg.e_model as f64;
         if epoch + 1 == cfg.e_model {
             stats.rc_mean = rc_mean;
             stats.re_mean = re_mean;
@@ -1054,7 +1063,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
             "iteration" => k + 1, "models" => models.len(),
             "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean,
             "policy_reward_in_new_model" => gen.policy_reward_in_model, "gen_policy_loss" => gen.ppo.policy_loss, "gen_value_loss" => gen.ppo.value_loss, "gen_explained_var" => gen.ppo.explained_variance,
-            "gen_approx_kl" => gen.ppo.approx_kl, "gen_seconds" => gen.seconds,
+            "gen_approx_kl" => gen.ppo.approx_kl, "gen_reward_clip_fraction" => gen.reward_clip_fraction, "gen_seconds" => gen.seconds,
             "model_return_mean" => mean(&pol.return_per_model), "model_return_min" => pol.return_per_model.iter().copied().fold(f64::INFINITY, f64::min),
             "model_return_max" => pol.return_per_model.iter().copied().fold(f64::NEG_INFINITY, f64::max),
             "critic_loss" => pol.critic_loss, "actor_loss" => pol.actor_loss, "alpha" => pol.alpha, "policy_seconds" => pol.seconds,

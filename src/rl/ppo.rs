@@ -372,6 +372,17 @@ impl ReturnNormalizer {
     pub fn apply(&self, rewards: &Tensor) -> Tensor {
         (rewards * self.scale()).clamp(-Self::CLIP, Self::CLIP)
     }
+
+    /// Batch: the fraction of the `alive` steps whose scaled reward [`Self::apply`] clips to ±10;
+    /// a large one means the clip, not the reward, shapes what PPO learns.
+    pub fn clipped_fraction(&self, rewards: &Tensor, alive: &Tensor) -> f64 {
+        tch::no_grad(|| {
+            let live = alive.gt(0.5);
+            let clipped = (rewards * self.scale()).abs().ge(Self::CLIP).logical_and(&live);
+            let n = f64::try_from(live.sum(Kind::Float)).unwrap_or(0.0);
+            if n > 0.0 { f64::try_from(clipped.sum(Kind::Float)).unwrap_or(0.0) / n } else { 0.0 }
+        })
+    }
 }
 
 /// Deterministic PPO actor (mean action, clipped to the bounds) on normalised observations.
@@ -561,6 +572,9 @@ mod tests {
             assert!((*got as f64 - (r * k).clamp(-10.0, 10.0)).abs() < 1e-5, "{got} vs {r} x {k}");
         }
         assert_eq!(scaled[5], 10.0, "clipped at 10");
+        // Only the dead step's 100 · k hits the clip, so it counts only once the step is live.
+        assert_eq!(batch.clipped_fraction(&rewards, &alive), 0.0);
+        assert!((batch.clipped_fraction(&rewards, &alive.ones_like()) - 1.0 / 6.0).abs() < 1e-12);
     }
 
     #[test]
