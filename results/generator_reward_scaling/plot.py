@@ -1,4 +1,5 @@
-"""Mean ± SE over seeds per parameter, scaled vs raw generation rewards, one panel per zero-data
+"""Mean ± SE over seeds per parameter, scaled vs raw generation rewards (and scaled with
+rc_horizon 5, variant "rc5"), one panel per zero-data
 setting of runs.csv, with the random policy's mean on the same episodes (variant "random") as a dashed line.
 
     python3 plot.py runs.csv figure.png
@@ -23,14 +24,14 @@ for r in rows:
 settings = sorted({s for s, _ in by})
 fig, axes = plt.subplots(1, len(settings), figsize=(5.5 * len(settings), 4))
 for ax, s in zip(axes, settings):
-    for v, colour in (("norm", "tab:blue"), ("raw", "tab:gray")):
+    for v, colour, name in (("norm", "tab:blue", "scaled"), ("raw", "tab:gray", "raw"), ("rc5", "tab:orange", "scaled, rc_horizon 5")):
         d = by.get((s, v))
         if not d:
             continue
         ps = sorted(d)
         m = [st.mean(d[p]) for p in ps]
         se = [st.stdev(d[p]) / len(d[p]) ** 0.5 if len(d[p]) > 1 else 0 for p in ps]
-        ax.errorbar(ps, m, yerr=se, marker="o", capsize=3, color=colour, label=f"{'scaled' if v == 'norm' else 'raw'} (n = {len(d[ps[0]])})")
+        ax.errorbar(ps, m, yerr=se, marker="o", capsize=3, color=colour, label=f"{name} (n = {len(d[ps[0]])})")
     task = next(t for t in TASKS if s.startswith(t))
     rnd = by.get((s, "random"), {})
     ax.plot(sorted(rnd), [st.mean(rnd[p]) for p in sorted(rnd)], "k--", label="random (same episodes)")
