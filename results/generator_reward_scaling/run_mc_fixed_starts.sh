@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # MountainCar with the fixed rehearsal starts (a671304): variants norm (configs/mountain_car.toml
-# as shipped, reward scaling on), rc5 (redm.rc_horizon = 5) and best (redm.final_policy =
-# "best-in-candidates"), each evaluated at coefs 2.0-4.0 for
+# as shipped, reward scaling on), rc5 (redm.rc_horizon = 5), best (redm.final_policy =
+# "best-in-candidates") and ph20 (redm.planner_horizon = 20, the rollout horizon H), each evaluated at coefs 2.0-4.0 for
 # 10 episodes (eval seed 0). SCHEDULE=short (default: E_model 60 / E_policy 10 / 6 iterations) or
 # table2 (the config's 200 / 20 / 25); JOBS lists "variant seed" pairs, default norm and rc5 x 0-4.
 # Two workers share a job queue; every finished job appends its rows to runs_pending.csv and its
@@ -27,7 +27,8 @@ job() {
     norm) ;;
     rc5) extra=(--set redm.rc_horizon=5);;
     best) extra=(--set 'redm.final_policy="best-in-candidates"');;
-    *) echo "variant must be norm, rc5 or best, not $v" >&2; return 1;;
+    ph20) extra=(--set redm.planner_horizon=20);;
+    *) echo "variant must be norm, rc5, best or ph20, not $v" >&2; return 1;;
   esac
   local t0=$SECONDS
   "$redm" train --task mountain-car --seed "$s" --threads 1 --config "$root/configs/mountain_car.toml" \
