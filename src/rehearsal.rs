@@ -617,16 +617,14 @@ fn model_experience(r: &Rollout, reward: &Tensor, flag: f64, value: &Mlp, gcfg: 
 /// One PPO batch from rollouts with their per-step model rewards [H, B] and critic flags (see
 /// [`model_experience`]); with `norm`, the rewards are scaled by the running return scale after
 /// all of this epoch's returns are recorded, so every part of the batch shares one scale. Also
-/// returns the fraction of live steps the scaling clips (0 without `norm`).
+/// returns the fraction of live steps the scaling clips, averaged over the parts (0 without `norm`).
 fn experiences(parts: &[(&Rollout, Tensor, f64)], mut norm: Option<&mut ReturnNormalizer>, value: &Mlp, gcfg: &PpoConfig) -> (PpoBatch, f64) {
-    if let Some(n) = norm.as_deref_mut() {
-        for (r, reward, _) in parts {
-            n.observe(reward, &Tensor::stack(&r.alive, 0));
+    let clipped = norm.as_deref_mut().map_or(0.0, |n| {
+        let alive: Vec<Tensor> = parts.iter().map(|(r, _, _)| Tensor::stack(&r.alive, 0)).collect();
+        for ((_, reward, _), alive) in parts.iter().zip(&alive) {
+            n.observe(reward, alive);
         }
-    }
-    let clipped = norm.as_deref().map_or(0.0, |n| {
-        let fractions: Vec<f64> = parts.iter().map(|(r, reward, _)| n.clipped_fraction(reward, &Tensor::stack(&r.alive, 0))).collect();
-        fractions.iter().sum::<f64>() / fractions.len().max(1) as f64
+        parts.iter().zip(&alive).map(|((_, reward, _), alive)| n.clipped_fraction(reward, alive)).sum::<f64>() / parts.len().max(1) as f64
     });
     let batches: Vec<PpoBatch> = parts.iter().map(|(r, reward, flag)| model_experience(r, &norm.as_deref().map_or_else(|| reward.shallow_clone(), |n| n.apply(reward)), *flag, value, gcfg)).collect();
     let cat = |f: &dyn Fn(&PpoBatch) -> &Tensor| Tensor::cat(&batches.iter().map(f).collect::<Vec<_>>(), 0);
