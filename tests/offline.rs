@@ -20,6 +20,9 @@ const TINY: &[&str] = &[
     "--set", "offline.planner_steps=50", "--set", "offline.pretrain_epochs=1", "--set", "offline.rollout_batch=16", "--set", "offline.rollout_horizon=4", "--set", "dynamics.max_epochs=2",
     "--set", "redm.e_model=1", "--set", "redm.generation_rollouts=4", "--set", "redm.planner_trajectories=3", "--set", "redm.horizon=4",
     "--set", "eval.episodes=1", "--set", "sac.batch_size=32", "--quiet",
+    // One LibTorch thread: the runs compared bit for bit below must not depend on how a loaded
+    // machine splits multi-threaded reductions (seen once: 1e-7 apart with the default 2).
+    "--threads", "1",
 ];
 
 #[test]
