@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# Variants of the zero-data runs in this folder, one `redm train` + `redm eval` per (variant, seed).
+# TASK=mountain-car (default): configs/mountain_car.toml with the fixed rehearsal starts (a671304),
+#   evaluated at coefs 2.0-4.0, eval seed 0. SCHEDULE=short (default: E_model 60 / E_policy 10 /
+#   6 iterations) or table2 (the config's 200 / 20 / 25).
+# TASK=inverted-pendulum: configs/inverted_pendulum_kinematic.toml with redm.mirror_actions (its own
+#   short schedule, 10 iterations), evaluated at gravities 0.5-1.5, eval seed 20000 + seed (the
+#   episodes of `redm experiment zero-data`).
+# Variants: norm (the config as shipped, reward scaling on), rc5 (redm.rc_horizon = 5), best
+# (redm.final_policy = "best-in-candidates"), ph20 (redm.planner_horizon = 20, the rollout horizon H).
+# Every evaluation is 10 episodes. JOBS lists "variant seed" pairs (default norm and rc5 x 0-4).
+# Two workers share a job queue; every finished job appends its rows to runs_pending.csv and its
+# iteration.csv to iterations/, so a cut-off keeps what finished.
+#   [TASK=inverted-pendulum] [SCHEDULE=table2] [JOBS="rc5 0,rc5 1"] bash results/generator_reward_scaling/run_variants.sh RUNS_DIR [WORKERS]
+set -euo pipefail
+here=$(cd "$(dirname "$0")" && pwd); root=$(cd "$here/../.." && pwd)
+runs=${1:?runs dir}; workers=${2:-2}
+mkdir -p "$runs"; queue="$runs/queue"; lock="$runs/lock"
+task=${TASK:-mountain-car}; schedule=${SCHEDULE:-short}
+case $task/$schedule in
+  mountain-car/short) sched=(--set redm.e_model=60 --set redm.e_policy=10 --set redm.e_total=6)
+    setting="mountain-car, E_model 60 / E_policy 10 / 6 iterations, fixed starts";;
+  mountain-car/table2) sched=(); setting="mountain-car, Table 2 (configs/mountain_car.toml), fixed starts";;
+  inverted-pendulum/short) sched=(--set redm.mirror_actions=true)
+    setting="inverted-pendulum, kinematic + mirror (configs/inverted_pendulum_kinematic.toml)";;
+  *) echo "TASK/SCHEDULE must be mountain-car/short, mountain-car/table2 or inverted-pendulum/short, not $task/$schedule" >&2; exit 2;;
+esac
+case $task in
+  mountain-car) config=mountain_car.toml; params=(2.0 2.5 3.0 3.5 4.0); eval_base=0; tag=mc_fixed_starts_$schedule;;
+  inverted-pendulum) config=inverted_pendulum_kinematic.toml; params=(0.5 0.8 1.0 1.2 1.5); eval_base=20000; tag=ip_kinematic_mirror;;
+esac
+[ -f "$queue" ] || if [ -n "${JOBS:-}" ]; then tr ',' '\n' <<< "$JOBS"; else for s in 0 1 2 3 4; do for v in norm rc5; do echo "$v $s"; done; done; fi > "$queue"
+redm="$root/target/release/redm"; bin=$(git -C "$root" rev-parse --short HEAD)
+machine="$(grep -m1 'model name' /proc/cpuinfo | sed 's/.*: //;s/(R)//g;s/ Processor//') $(nproc)-core"
+job() {
+  local v=$1 s=$2 dir="$runs/$1_s$2" extra=()
+  case $v in
+    norm) ;;
+    rc5) extra=(--set redm.rc_horizon=5);;
+    best) extra=(--set 'redm.final_policy="best-in-candidates"');;
+    ph20) extra=(--set redm.planner_horizon=20);;
+    *) echo "variant must be norm, rc5, best or ph20, not $v" >&2; return 1;;
+  esac
+  local t0=$SECONDS eval_seed=$((eval_base + s))
+  "$redm" train --task "$task" --seed "$s" --threads 1 --config "$root/configs/$config" \
+    "${sched[@]}" --set eval.episodes=5 \
+    --set "run.runs_dir=\"$dir\"" "${extra[@]}" > "$dir.train.log" 2>&1
+  local train_s=$((SECONDS - t0)) run; run=$(ls -d "$dir/$task"/redm/*/ | head -1)
+  for p in "${params[@]}"; do
+    "$redm" eval --policy "$run" --task "$task" --param "$p" --episodes 10 --seed "$eval_seed" --threads 1 --quiet --out "$dir.eval_$p.json"
+    local ret; ret=$(python3 -c "import json,sys; print(round(json.load(open(sys.argv[1]))['result']['mean'],2))" "$dir.eval_$p.json")
+    (flock 9; echo "\"$setting\",$v,$s,$p,$ret,$eval_seed,$train_s,$bin,$machine" >> "$here/runs_pending.csv") 9>"$lock"
+  done
+  cp "$run/iteration.csv" "$here/iterations/${tag}_${v}_seed$s.csv"
+  [ "$s" = 0 ] && cp "$run/config.toml" "$here/iterations/${tag}_$v.config.toml"
+  return 0
+}
+worker() {
+  while true; do
+    local line
+    line=$( (flock 9; l=$(head -1 "$queue"); [ -n "$l" ] && sed -i 1d "$queue"; echo "$l") 9>"$lock")
+    [ -z "$line" ] && return 0
+    job $line || echo "job $line failed" >&2
+  done
+}
+for i in $(seq "$workers"); do worker & done
+wait
