@@ -1,5 +1,5 @@
 """Mean ± SE over seeds per parameter, scaled vs raw generation rewards (and scaled with
-rc_horizon 5, best-in-candidates or planner_horizon 20: variants "rc5", "best", "ph20"), one panel per zero-data
+rc_horizon 5, best-in-candidates or planner_horizon 20: variants "rc5", "best", "ph20"; "ph20l" adds λ 0.05), one panel per zero-data
 setting of runs.csv, with the random policy's mean on the same episodes (variant "random") as a dashed line.
 
     python3 plot.py runs.csv figure.png
@@ -24,7 +24,7 @@ for r in rows:
 settings = sorted({s for s, _ in by})
 fig, axes = plt.subplots(1, len(settings), figsize=(5.5 * len(settings), 4))
 for ax, s in zip(axes, settings):
-    for v, colour, name in (("norm", "tab:blue", "scaled"), ("raw", "tab:gray", "raw"), ("rc5", "tab:orange", "scaled, rc_horizon 5"), ("best", "tab:green", "scaled, best-in-candidates"), ("ph20", "tab:red", "scaled, planner_horizon 20")):
+    for v, colour, name in (("norm", "tab:blue", "scaled"), ("raw", "tab:gray", "raw"), ("rc5", "tab:orange", "scaled, rc_horizon 5"), ("best", "tab:green", "scaled, best-in-candidates"), ("ph20", "tab:red", "scaled, planner_horizon 20"), ("ph20l", "tab:purple", "scaled, planner_horizon 20, λ 0.05")):
         d = by.get((s, v))
         if not d:
             continue
