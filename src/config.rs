@@ -48,6 +48,11 @@ pub struct RunConfig {
     pub device: String,
     /// Intra-op threads for LibTorch; 0 = all cores. Interop threads are fixed to 1.
     pub threads: usize,
+    /// Flush subnormal floats to zero on the CPU (x86 FTZ/DAZ, PyTorch's `set_flush_denormal`).
+    /// Adam's first moment of a weight whose gradient stays zero (a dead ReLU unit's) decays into
+    /// the subnormal range, where every multiply takes a microcode assist: a 256x256 critic's
+    /// Adam step slows 1.5x over 4000 updates without it.
+    pub flush_denormals: bool,
     /// Root of the run directories: `<runs_dir>/<task>/<algo>/<UTC time>_s<seed>/`.
     pub runs_dir: PathBuf,
 }
@@ -60,6 +65,7 @@ impl Default for RunConfig {
             seed: 0,
             device: "cpu".into(),
             threads: 2,
+            flush_denormals: true,
             runs_dir: PathBuf::from("runs"),
         }
     }

@@ -56,6 +56,9 @@ pub fn setup_torch(config: &Config) -> Result<Device> {
     } else {
         config.run.threads
     };
+    if config.run.flush_denormals {
+        flush_denormals();
+    }
     tch::set_num_threads(threads as i32);
     tch::set_num_interop_threads(1);
     if let Device::Cuda(i) = device {
@@ -64,6 +67,20 @@ pub fn setup_torch(config: &Config) -> Result<Device> {
         }
     }
     Ok(device)
+}
+
+/// Sets the calling thread's FTZ and DAZ bits (subnormal results and inputs become zero), as
+/// `torch.set_flush_denormal(True)` does. Threads started afterwards (LibTorch's intra-op pool,
+/// created at its first parallel op) inherit the bits. A no-op off x86-64.
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: MXCSR only changes how subnormals are rounded; nothing in redm relies on them
+    // (`_mm_setcsr` is deprecated because LLVM may constant-fold with the default mode).
+    #[allow(deprecated)]
+    unsafe {
+        use std::arch::x86_64::{_mm_getcsr, _mm_setcsr};
+        _mm_setcsr(_mm_getcsr() | 0x8040);
+    }
 }
 
 /// Seeds tch's global generator and returns the Rust RNG for everything else; environments are
@@ -268,6 +285,22 @@ macro_rules! record {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn flushing_denormals_zeroes_subnormals_in_this_thread_and_threads_it_starts() {
+        // A fresh thread, so that the bits set here leak into no other test.
+        std::thread::spawn(|| {
+            let halve = |t: &tch::Tensor| f64::try_from(t * 0.5).unwrap();
+            let tiny = tch::Tensor::from_slice(&[1e-39f32]);
+            assert!(halve(&tiny) > 0.0, "subnormals are kept by default");
+            flush_denormals();
+            assert_eq!(halve(&tiny), 0.0);
+            assert_eq!(std::thread::spawn(move || halve(&tiny)).join().unwrap(), 0.0, "a thread started afterwards keeps subnormals");
+        })
+        .join()
+        .unwrap();
+    }
 
     #[cfg(target_os = "linux")]
     #[test]
