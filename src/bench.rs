@@ -20,7 +20,6 @@ use rand::rngs::StdRng;
 use rand::Rng;
 use serde_json::{json, Map, Value};
 use std::time::Instant;
-use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
 
 pub fn median(xs: &[f64]) -> f64 {
@@ -412,7 +411,7 @@ pub fn measure_ensemble(steps: usize, repeats: usize, device: Device) -> Result<
     let cfg = DynamicsConfig::default();
     let (o, a, n) = (17i64, 6i64, 50_000i64);
     let model = GaussianEnsemble::new(o, a, &cfg, device)?;
-    let mut opt = tch::nn::Adam::default().build(&model.vs, cfg.lr)?;
+    let mut opt = crate::optim::Adam::for_stores(&[&model.vs], crate::optim::AdamConfig::lr(cfg.lr))?;
     let opts = (Kind::Float, device);
     let out = o + i64::from(cfg.predict_reward);
     let (obs, act, target) = (Tensor::randn([n, o], opts), Tensor::rand([n, a], opts) * 2.0 - 1.0, Tensor::randn([n, out], opts));

@@ -6,6 +6,7 @@
 //! log-variance soft-clamped between learnable bounds.
 
 use crate::nn::EnsembleLinear;
+use crate::optim::{Adam, AdamConfig};
 use crate::rl::ppo::GaussianPolicy;
 use crate::tasks::Link;
 use anyhow::{bail, Context, Result};
@@ -13,7 +14,7 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -445,7 +446,7 @@ impl GaussianEnsemble {
         self.fit_scaler(&Tensor::cat(&[&tr_obs, &tr_act], -1));
         let delta_std = (delta.std_dim(0, false, false) / self.delta_scale()).clamp_min(1e-6);
 
-        let mut opt = nn::Adam::default().build(&self.vs, cfg.lr).context("building Adam")?;
+        let mut opt = Adam::for_stores(&[&self.vs], AdamConfig::lr(cfg.lr)).context("building Adam")?;
         let n_train = n - holdout;
         let e = self.members;
         let bootstrap = Tensor::randint(n_train, [e, n_train], (Kind::Int64, device));
@@ -770,10 +771,7 @@ mod tests {
         let model = GaussianEnsemble::new(2, 1, &cfg, Device::Cpu).unwrap();
         let vvs = nn::VarStore::new(Device::Cpu);
         let value = ppo::value_net(vvs.root(), 3, &[32]);
-        let mut mopt = nn::Adam::default().build(&model.vs, 3e-3).unwrap();
-        let mut vopt = nn::Adam::default().build(&vvs, 3e-3).unwrap();
-        let mut params = model.vs.trainable_variables();
-        params.extend(vvs.trainable_variables());
+        let mut opt = Adam::for_stores(&[&model.vs, &vvs], AdamConfig::lr(3e-3)).unwrap();
         let pcfg = PpoConfig { minibatches: 4, ..Default::default() };
         let opts = (Kind::Float, Device::Cpu);
         let obs = Tensor::randn([256, 3], opts);
@@ -789,7 +787,7 @@ mod tests {
             let r = -(&act - 0.5).square().sum_dim_intlist(-1, false, Kind::Float);
             let v = tch::no_grad(|| value.forward(&obs).view([-1]));
             let batch = PpoBatch { obs, actions: act, log_probs: lp, advantages: &r - &v, returns: r, values: v };
-            ppo::update(&model, &|x: &Tensor| value.forward(x), &mut [&mut mopt, &mut vopt], &params, &batch, &pcfg);
+            ppo::update(&model, &|x: &Tensor| value.forward(x), &mut opt, &batch, &pcfg);
         }
         let after = f64::try_from(model.dist(&obs).0.mean(Kind::Float)).unwrap();
         assert!((after - 0.5).abs() < 0.15 && (before - 0.5).abs() > 0.3, "mean Δs {before} -> {after}");

@@ -5,6 +5,7 @@
 //! - [`gym`]: the pyo3 bridge to gymnasium for ground-truth evaluation
 //! - [`config`], [`run`]: configuration, run directories, metrics, progress, seeding
 //! - [`nn`]: MLPs, the tanh-Gaussian actor, twin critics, `EnsembleLinear`
+//! - [`optim`]: Adam over one flat parameter buffer, Polyak averaging of target networks
 //! - [`dynamics`]: Gaussian dynamics models / ensembles trained by NLL
 //! - [`encoder`]: context encoders φ (Transformer, GRU) [Eq. 1]
 //! - [`rl`]: SAC (`rl::sac`), PPO (`rl::ppo`), TD3+BC (`rl::td3bc`), replay buffers (`rl::buffer`)
@@ -31,6 +32,7 @@ pub mod export;
 pub mod gym;
 pub mod nn;
 pub mod offline;
+pub mod optim;
 pub mod rehearsal;
 pub mod rl;
 pub mod run;

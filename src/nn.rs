@@ -227,18 +227,6 @@ impl EnsembleLinear {
     }
 }
 
-/// Polyak averaging `target ← τ·source + (1-τ)·target`, in place and without autograd. The two
-/// stores must hold the same variable names.
-pub fn polyak_update(target: &nn::VarStore, source: &nn::VarStore, tau: f64) {
-    let src = source.variables();
-    tch::no_grad(|| {
-        for (name, mut t) in target.variables() {
-            let s = &src[&name];
-            let _ = t.lerp_(s, tau);
-        }
-    });
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -317,19 +305,5 @@ mod tests {
         let y2 = l.forward(&x2);
         assert_eq!(y2.size(), [5, 7, 4]);
         assert!(bool::try_from(y2.get(2).allclose(&l.forward_member(&x2, 2), 1e-5, 1e-6, false)).unwrap());
-    }
-
-    #[test]
-    fn polyak_update_moves_targets_by_tau() {
-        let src = nn::VarStore::new(Device::Cpu);
-        let mut tgt = nn::VarStore::new(Device::Cpu);
-        let _a = TwinQ::new(src.root(), 3, 1, &[4]);
-        let _b = TwinQ::new(tgt.root(), 3, 1, &[4]);
-        tgt.copy(&src).unwrap();
-        let before = tgt.variables()["q1.layers.0.weight"].copy();
-        tch::no_grad(|| { let _ = src.variables()["q1.layers.0.weight"].shallow_clone().fill_(1.0); });
-        polyak_update(&tgt, &src, 0.25);
-        let expected = &before * 0.75 + 0.25;
-        assert!(bool::try_from(tgt.variables()["q1.layers.0.weight"].allclose(&expected, 1e-6, 1e-6, false)).unwrap());
     }
 }

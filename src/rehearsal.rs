@@ -23,6 +23,7 @@ use crate::encoder::{transition_features, ContextWindow};
 use crate::eval::{evaluate, ContextActor};
 use crate::gym::GymEnv;
 use crate::nn::{gaussian_log_prob, Mlp};
+use crate::optim::{Adam, AdamConfig};
 use crate::record;
 use crate::rl::buffer::ReplayBuffer;
 use crate::rl::ppo::{self, GaussianPolicy, PpoBatch, PpoConfig, ReturnNormalizer};
@@ -33,7 +34,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
-use tch::nn::{self as tnn, Module, OptimizerConfig};
+use tch::nn::{self as tnn, Module};
 use tch::{Device, Kind, Tensor};
 
 /// What a fresh candidate standardises its inputs by (see [`RedmConfig::model_input_scale`]).
@@ -674,10 +675,8 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
     let gcfg = &cfg.generator;
     let vvs = tnn::VarStore::new(device);
     let value: Mlp = ppo::value_net(vvs.root(), o + a + 1, &gcfg.hidden);
-    let mut mopt = tnn::Adam { eps: 1e-5, ..Default::default() }.build(&model.vs, gcfg.lr)?;
-    let mut vopt = tnn::Adam { eps: 1e-5, ..Default::default() }.build(&vvs, gcfg.lr)?;
-    let mut params = model.vs.trainable_variables();
-    params.extend(vvs.trainable_variables());
+    // One Adam over the candidate and its critic: one global gradient norm (CleanRL's PPO).
+    let mut opt = Adam::for_stores(&[&model.vs, &vvs], AdamConfig::lr(gcfg.lr).eps(1e-5))?;
     let (use_rc, use_re) = match cfg.ablation {
         Ablation::NoDiversity => (false, true),
         Ablation::NoEligibility => (true, false),
@@ -690,8 +689,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
     for epoch in 0..cfg.e_model {
         if gcfg.anneal_lr {
             let lr = gcfg.lr * (1.0 - epoch as f64 / cfg.e_model as f64);
-            mopt.set_lr(lr);
-            vopt.set_lr(lr);
+            opt.set_lr(lr);
         }
         let s0 = guide.map_or_else(|| initial_states(task, cfg, n, device), |g| g.starts(n));
         // Regret: every trajectory from a start shares the model's noise (common random numbers).
@@ -739,7 +737,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
         };
         let aux = || guide.map_or_else(|| Tensor::zeros([], (Kind::Float, device)), nll);
         let reg = guide.map(|g| ppo::Regulariser { pg_weight: g.alpha_star, aux: &aux });
-        let st = ppo::update_regularised(&model as &dyn GaussianPolicy, &value_fn, &mut [&mut mopt, &mut vopt], &params, &batch, gcfg, reg.as_ref());
+        let st = ppo::update_regularised(&model as &dyn GaussianPolicy, &value_fn, &mut opt, &batch, gcfg, reg.as_ref());
         stats.reward_clip_fraction += clipped / cfg.e_model as f64;
         if epoch + 1 == cfg.e_model {
             stats.rc_mean = rc_mean;

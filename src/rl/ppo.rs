@@ -10,13 +10,14 @@
 use crate::eval::{evaluate, Actor};
 use crate::gym::{Env, GymEnv};
 use crate::nn::{gaussian_log_prob, Activation, LinearInit, Mlp};
+use crate::optim::{Adam, AdamConfig};
 use crate::record;
 use crate::rl::{log_eval, OnlineReport, OnlineSpec};
 use crate::run::RunDir;
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
-use tch::nn::{self, Module, OptimizerConfig};
+use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -167,25 +168,6 @@ fn explained_variance(y: &Tensor, pred: &Tensor) -> f64 {
     if var > 0.0 { 1.0 - resid / var } else { f64::NAN }
 }
 
-/// Scales all gradients so their global L2 norm is at most `max`; returns the norm before.
-pub fn clip_grad_norm(params: &[Tensor], max: f64) -> f64 {
-    let grads: Vec<Tensor> = params.iter().map(|p| p.grad()).filter(|g| g.defined()).collect();
-    if grads.is_empty() {
-        return 0.0;
-    }
-    let total = Tensor::stack(&grads.iter().map(|g| g.norm()).collect::<Vec<_>>(), 0).norm();
-    let norm = f64::try_from(&total).unwrap_or(f64::NAN);
-    let scale = max / (norm + 1e-6);
-    if scale < 1.0 {
-        tch::no_grad(|| {
-            for mut g in grads {
-                let _ = g.g_mul_scalar_(scale);
-            }
-        });
-    }
-    norm
-}
-
 /// A regularised PPO objective: `pg_weight` x (clipped surrogate - entropy bonus) + value loss +
 /// `aux()` (drawn afresh per minibatch). ReDM-o's Eq. 4 weights the generation objective by α* and
 /// adds the model's negative log-likelihood of the offline data (paper Section 3.4, Appendix C.2).
@@ -194,14 +176,14 @@ pub struct Regulariser<'a> {
     pub aux: &'a dyn Fn() -> Tensor,
 }
 
-/// PPO epochs over `batch`. `params` are all trainable tensors of policy and value (for the global
-/// gradient norm); every optimizer in `opts` is zeroed and stepped together.
-pub fn update(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, opts: &mut [&mut nn::Optimizer], params: &[Tensor], b: &PpoBatch, cfg: &PpoConfig) -> PpoStats {
-    update_regularised(policy, value, opts, params, b, cfg, None)
+/// PPO epochs over `batch`; `opt` holds the parameters of policy and value together (one global
+/// gradient norm, as CleanRL's single optimiser).
+pub fn update(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, opt: &mut Adam, b: &PpoBatch, cfg: &PpoConfig) -> PpoStats {
+    update_regularised(policy, value, opt, b, cfg, None)
 }
 
 /// [`update`] with an optional [`Regulariser`].
-pub fn update_regularised(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, opts: &mut [&mut nn::Optimizer], params: &[Tensor], b: &PpoBatch, cfg: &PpoConfig, reg: Option<&Regulariser>) -> PpoStats {
+pub fn update_regularised(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -> Tensor, opt: &mut Adam, b: &PpoBatch, cfg: &PpoConfig, reg: Option<&Regulariser>) -> PpoStats {
     let n = b.obs.size()[0];
     let mb = (n / cfg.minibatches).max(1);
     let mut stats = PpoStats { explained_variance: explained_variance(&b.returns, &b.values), ..PpoStats::default() };
@@ -243,14 +225,9 @@ pub fn update_regularised(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -
                 stats.aux_loss = f64::try_from(&aux).unwrap_or(f64::NAN);
                 loss = loss + aux;
             }
-            for o in opts.iter_mut() {
-                o.zero_grad();
-            }
-            loss.backward();
-            clip_grad_norm(params, cfg.max_grad_norm);
-            for o in opts.iter_mut() {
-                o.step();
-            }
+            opt.backward(&loss);
+            opt.clip_grad_norm(cfg.max_grad_norm);
+            opt.step();
             stats.policy_loss = f64::try_from(&pg_loss).unwrap_or(f64::NAN);
             stats.value_loss = f64::try_from(&v_loss).unwrap_or(f64::NAN);
             stats.entropy = f64::try_from(&entropy).unwrap_or(f64::NAN);
@@ -412,8 +389,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &PpoConfig, run: &RunDir) -> Result<
     let vs = nn::VarStore::new(device);
     let policy = GaussianMlpPolicy::new(vs.root(), o, a, &cfg.hidden);
     let critic = value_net(vs.root() / "critic", o, &cfg.hidden);
-    let mut opt = nn::Adam { eps: 1e-5, ..Default::default() }.build(&vs, cfg.lr)?;
-    let params: Vec<Tensor> = vs.trainable_variables();
+    let mut opt = Adam::for_stores(&[&vs], AdamConfig::lr(cfg.lr).eps(1e-5))?;
     let mut metrics = run.metrics()?;
     let mut obs_rms = RunningMeanStd::new(o as usize);
     let mut ret_norm = ReturnNormalizer::new(cfg.gamma);
@@ -490,7 +466,7 @@ pub fn train_online(spec: &OnlineSpec, cfg: &PpoConfig, run: &RunDir) -> Result<
             values: values.view([-1]),
         };
         let value_fn = |x: &Tensor| critic.forward(x);
-        let stats = update(&policy, &value_fn, &mut [&mut opt], &params, &batch, cfg);
+        let stats = update(&policy, &value_fn, &mut opt, &batch, cfg);
         updates += stats.epochs * cfg.minibatches as usize;
         bar.inc(1);
         if report.env_steps >= next_eval || it + 1 == iterations {
@@ -577,19 +553,6 @@ mod tests {
         assert!((batch.clipped_fraction(&rewards, &alive.ones_like()) - 1.0 / 6.0).abs() < 1e-12);
     }
 
-    #[test]
-    fn grad_clipping_caps_the_global_norm() {
-        let a = Tensor::from_slice(&[3.0f32]).set_requires_grad(true);
-        let b = Tensor::from_slice(&[4.0f32]).set_requires_grad(true);
-        let loss = (&a * &a + &b * &b) * 0.5; // grads 3 and 4: norm 5
-        loss.backward();
-        let before = clip_grad_norm(&[a.shallow_clone(), b.shallow_clone()], 1.0);
-        assert!((before - 5.0).abs() < 1e-5);
-        let ga = f64::try_from(a.grad()).unwrap();
-        let gb = f64::try_from(b.grad()).unwrap();
-        assert!(((ga * ga + gb * gb).sqrt() - 1.0).abs() < 1e-4);
-    }
-
     /// On a one-step problem with reward -(a - 0.7)², PPO moves the Gaussian mean to 0.7.
     #[test]
     fn ppo_update_improves_a_one_step_bandit() {
@@ -597,8 +560,7 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let policy = GaussianMlpPolicy::new(vs.root(), 2, 1, &[16]);
         let critic = value_net(vs.root() / "critic", 2, &[16]);
-        let mut opt = nn::Adam::default().build(&vs, 3e-3).unwrap();
-        let params = vs.trainable_variables();
+        let mut opt = Adam::for_stores(&[&vs], AdamConfig::lr(3e-3)).unwrap();
         let cfg = PpoConfig { minibatches: 4, ..Default::default() };
         for _ in 0..40 {
             let obs = Tensor::randn([256, 2], (Kind::Float, Device::Cpu));
@@ -611,7 +573,7 @@ mod tests {
             let r = -(act.squeeze_dim(1) - 0.7).square();
             let v = tch::no_grad(|| critic.forward(&obs).view([-1]));
             let batch = PpoBatch { obs, actions: act, log_probs: lp, advantages: &r - &v, returns: r, values: v };
-            update(&policy, &|x: &Tensor| critic.forward(x), &mut [&mut opt], &params, &batch, &cfg);
+            update(&policy, &|x: &Tensor| critic.forward(x), &mut opt, &batch, &cfg);
         }
         let (m, _) = policy.dist(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)));
         let m = f64::try_from(m).unwrap();

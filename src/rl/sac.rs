@@ -12,7 +12,8 @@ use crate::checkpoint;
 use crate::encoder::{ContextEncoder, EncoderConfig};
 use crate::eval::{evaluate, ContextActor, EvalResult};
 use crate::gym::{Env, GymEnv, Step};
-use crate::nn::{polyak_update, TanhGaussianActor, TwinQ};
+use crate::nn::{TanhGaussianActor, TwinQ};
+use crate::optim::{polyak_update, Adam, AdamConfig, FlatParams};
 use crate::record;
 use crate::rl::buffer::{Batch, ReplayBuffer};
 use crate::rl::{log_eval, OnlineReport, OnlineSpec};
@@ -23,7 +24,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -85,9 +86,11 @@ pub struct Sac {
     pub encoder: Option<ContextEncoder>,
     target_encoder: Option<ContextEncoder>,
     log_alpha: Tensor,
-    actor_opt: nn::Optimizer,
-    critic_opt: nn::Optimizer,
-    alpha_opt: nn::Optimizer,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    alpha_opt: Adam,
+    /// The target store's variables in one buffer, lined up with `critic_opt`'s (Polyak).
+    target_params: FlatParams,
     target_entropy: f64,
     pub cfg: SacConfig,
     /// The encoder's architecture (None without context), for exports that rebuild it.
@@ -118,9 +121,10 @@ impl Sac {
         // CleanRL starts a tuned temperature at α = 1 (log α = 0); a fixed one is `alpha`.
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(if cfg.autotune { 0.0 } else { cfg.alpha.ln() }));
         Ok(Sac {
-            actor_opt: nn::Adam::default().build(&actor_vs, cfg.policy_lr)?,
-            critic_opt: nn::Adam::default().build(&critic_vs, cfg.q_lr)?,
-            alpha_opt: nn::Adam::default().build(&alpha_vs, cfg.q_lr)?,
+            actor_opt: Adam::for_stores(&[&actor_vs], AdamConfig::lr(cfg.policy_lr))?,
+            critic_opt: Adam::for_stores(&[&critic_vs], AdamConfig::lr(cfg.q_lr))?,
+            alpha_opt: Adam::for_stores(&[&alpha_vs], AdamConfig::lr(cfg.q_lr))?,
+            target_params: FlatParams::of_stores(&[&target_vs])?,
             actor_vs,
             critic_vs,
             target_vs,
@@ -209,11 +213,8 @@ impl Sac {
 
         if self.updates % self.cfg.policy_delay == 0 {
             let x = x.detach();
-            // The actor's loss needs dQ/da only: no gradients for the critics' weights.
-            let critic_params = self.critic_vs.trainable_variables();
-            for p in &critic_params {
-                let _ = p.set_requires_grad(false);
-            }
+            // The actor's optimiser differentiates for the actor's weights only, so the critics'
+            // weight gradients are never computed (dQ/da is all the actor loss needs).
             for _ in 0..self.cfg.policy_delay {
                 let alpha = self.log_alpha.exp().detach();
                 let pi = self.actor.sample(&x);
@@ -229,11 +230,8 @@ impl Sac {
                     self.alpha_opt.backward_step(&alpha_loss);
                 }
             }
-            for p in &critic_params {
-                let _ = p.set_requires_grad(true);
-            }
         }
-        polyak_update(&self.target_vs, &self.critic_vs, self.cfg.tau);
+        polyak_update(&mut self.target_params, &self.critic_opt.params, self.cfg.tau);
         self.updates += 1;
         stats
     }

@@ -12,7 +12,8 @@ use crate::checkpoint;
 use crate::datasets::OfflineTensors;
 use crate::eval::{evaluate, Actor};
 use crate::gym::Env;
-use crate::nn::{polyak_update, Activation, LinearInit, Mlp, TwinQ};
+use crate::nn::{Activation, LinearInit, Mlp, TwinQ};
+use crate::optim::{polyak_update, Adam, AdamConfig, FlatParams};
 use crate::record;
 use crate::rl::buffer::Batch;
 use crate::run::RunDir;
@@ -20,7 +21,7 @@ use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
-use tch::nn::{self, Module, OptimizerConfig};
+use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 /// Added to the dataset's std (CORL `compute_mean_std(..., eps=1e-3)`): constant dimensions stay finite.
@@ -88,8 +89,11 @@ pub struct Td3Bc {
     actor_target: Mlp,
     critic: TwinQ,
     critic_target: TwinQ,
-    actor_opt: nn::Optimizer,
-    critic_opt: nn::Optimizer,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    /// The target stores' variables in one buffer each, lined up with the optimisers' (Polyak).
+    actor_target_params: FlatParams,
+    critic_target_params: FlatParams,
     /// State normaliser `(s - mean) / std`, [obs_dim] each (0 and 1 until fitted).
     pub obs_mean: Tensor,
     pub obs_std: Tensor,
@@ -118,9 +122,11 @@ impl Td3Bc {
         actor_target_vs.copy(&actor_vs)?;
         critic_target_vs.copy(&critic_vs)?;
         Ok(Td3Bc {
-            actor_opt: nn::Adam::default().build(&actor_vs, cfg.actor_lr)?,
+            actor_opt: Adam::for_stores(&[&actor_vs], AdamConfig::lr(cfg.actor_lr))?,
             // One Adam over both critics equals CORL's two (Adam is per parameter).
-            critic_opt: nn::Adam::default().build(&critic_vs, cfg.critic_lr)?,
+            critic_opt: Adam::for_stores(&[&critic_vs], AdamConfig::lr(cfg.critic_lr))?,
+            actor_target_params: FlatParams::of_stores(&[&actor_target_vs])?,
+            critic_target_params: FlatParams::of_stores(&[&critic_target_vs])?,
             actor_vs,
             actor_target_vs,
             critic_vs,
@@ -192,25 +198,19 @@ impl Td3Bc {
 
         // CORL counts from 1 and updates the actor and all targets when total_it % policy_freq == 0.
         if self.updates % self.cfg.policy_delay == 0 {
-            // The actor's loss needs dQ/da only: no gradients for the critics' weights.
-            let critic_params = self.critic_vs.trainable_variables();
-            for p in &critic_params {
-                let _ = p.set_requires_grad(false);
-            }
+            // The actor's optimiser differentiates for the actor's weights only: the critics' weight
+            // gradients are never computed.
             let pi = Self::policy(&self.actor, &s, bound);
             let q = self.critic.q1.forward(&Tensor::cat(&[&s, &pi], -1)).squeeze_dim(-1);
             let lambda = (self.cfg.alpha / q.abs().mean(Kind::Float)).detach();
             let bc = pi.mse_loss(&b.act, tch::Reduction::Mean);
             let actor_loss = -&lambda * q.mean(Kind::Float) + &bc;
             self.actor_opt.backward_step(&actor_loss);
-            for p in &critic_params {
-                let _ = p.set_requires_grad(true);
-            }
             stats.actor_loss = Some(f64::try_from(&actor_loss).unwrap_or(f64::NAN));
             stats.bc_mse = Some(f64::try_from(&bc).unwrap_or(f64::NAN));
             stats.lambda = Some(f64::try_from(&lambda).unwrap_or(f64::NAN));
-            polyak_update(&self.critic_target_vs, &self.critic_vs, self.cfg.tau);
-            polyak_update(&self.actor_target_vs, &self.actor_vs, self.cfg.tau);
+            polyak_update(&mut self.critic_target_params, &self.critic_opt.params, self.cfg.tau);
+            polyak_update(&mut self.actor_target_params, &self.actor_opt.params, self.cfg.tau);
         }
         stats
     }
