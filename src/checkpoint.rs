@@ -2,8 +2,8 @@
 //! e.g. `actor.trunk.layers.0.weight`) plus a JSON sidecar of counters. Written atomically
 //! (temp file, fsync, rename) so a kill at any moment leaves the previous checkpoint loadable.
 //!
-//! Adam moments live inside LibTorch's optimizer, which cannot export them: a resumed learner
-//! restarts its optimizer state (the README says so).
+//! Adam moments (`optim::Adam`) are not saved: a resumed learner restarts its optimizer state
+//! (the README says so).
 
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::HashMap;
