@@ -147,10 +147,10 @@ pub struct Adam {
     cfg: AdamConfig,
     exp_avg: Tensor,
     exp_avg_sq: Tensor,
-    /// Gradient of the last [`Adam::backward`], consumed by [`Adam::step`].
-    grad: Option<Tensor>,
-    /// Where [`Adam::backward`] writes (one allocation for the optimiser's life).
-    grad_buf: Tensor,
+    /// Where [`Adam::backward`] writes the gradient (one allocation for the optimiser's life).
+    grad: Tensor,
+    /// `grad` holds a gradient that [`Adam::step`] has not used yet.
+    pending: bool,
     steps: i32,
 }
 
@@ -158,8 +158,8 @@ impl Adam {
     pub fn new(params: FlatParams, cfg: AdamConfig) -> Adam {
         let exp_avg = params.flat.zeros_like();
         let exp_avg_sq = params.flat.zeros_like();
-        let grad_buf = params.flat.zeros_like();
-        Adam { params, cfg, exp_avg, exp_avg_sq, grad: None, grad_buf, steps: 0 }
+        let grad = params.flat.zeros_like();
+        Adam { params, cfg, exp_avg, exp_avg_sq, grad, pending: false, steps: 0 }
     }
 
     /// Adam over the trainable variables of the stores, which then live in one buffer.
@@ -173,41 +173,45 @@ impl Adam {
 
     /// Computes and keeps the gradient of `loss`.
     pub fn backward(&mut self, loss: &Tensor) {
-        let buf = self.grad_buf.shallow_clone();
-        self.params.gradient(loss, &buf);
-        self.grad = Some(buf);
+        self.params.gradient(loss, &self.grad);
+        self.pending = true;
     }
 
     /// Scales the kept gradient so its L2 norm is at most `max`; returns the norm before.
     pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
-        let Some(g) = self.grad.as_mut() else { return 0.0 };
-        let norm = f64::try_from(g.norm()).unwrap_or(f64::NAN);
+        if !self.pending {
+            return 0.0;
+        }
+        let norm = f64::try_from(self.grad.norm()).unwrap_or(f64::NAN);
         let scale = max / (norm + 1e-6);
         if scale < 1.0 {
-            let _ = g.g_mul_scalar_(scale);
+            let _ = self.grad.g_mul_scalar_(scale);
         }
         norm
     }
 
     /// One Adam step with the kept gradient (none kept: nothing happens).
     pub fn step(&mut self) {
-        let Some(g) = self.grad.take() else { return };
+        if !std::mem::take(&mut self.pending) {
+            return;
+        }
         self.steps += 1;
         let c = StepCoefs::new(&self.cfg, self.steps);
         tch::no_grad(|| {
             if self.params.flat.device() == Device::Cpu && self.params.flat.kind() == Kind::Float {
                 // SAFETY: four distinct contiguous f32 CPU buffers of one length (`new` and
                 // `gradient` build them so), and no other reference reads them during the loop.
-                let (p, g, m, v) = unsafe { (slice_mut(&self.params.flat), slice_mut(&g), slice_mut(&self.exp_avg), slice_mut(&self.exp_avg_sq)) };
+                let (p, g, m, v) = unsafe { (slice_mut(&self.params.flat), slice_mut(&self.grad), slice_mut(&self.exp_avg), slice_mut(&self.exp_avg_sq)) };
                 fused_step(p, g, m, v, &c);
             } else {
-                self.step_with_tensor_ops(&g, &c);
+                self.step_with_tensor_ops(&c);
             }
         });
     }
 
     /// The same step as LibTorch ops (CUDA, or other kinds): eleven passes over the buffer.
-    fn step_with_tensor_ops(&mut self, g: &Tensor, c: &StepCoefs) {
+    fn step_with_tensor_ops(&mut self, c: &StepCoefs) {
+        let g = &self.grad;
         let _ = self.exp_avg.g_mul_scalar_(c.beta1).g_add_(&(g * (1.0 - c.beta1)));
         let _ = self.exp_avg_sq.g_mul_scalar_(c.beta2).addcmul_(&(g * (1.0 - c.beta2)), g);
         let denom = (self.exp_avg_sq.sqrt() / c.bias2_sqrt).g_add_scalar_(c.eps);
@@ -332,10 +336,10 @@ mod tests {
         for _ in 0..10 {
             a.backward_step(&n_a.forward(&x).square().mean(Kind::Float));
             b.backward(&n_b.forward(&x).square().mean(Kind::Float));
-            let g = b.grad.take().unwrap();
+            b.pending = false;
             b.steps += 1;
             let c = StepCoefs::new(&b.cfg, b.steps);
-            tch::no_grad(|| b.step_with_tensor_ops(&g, &c));
+            tch::no_grad(|| b.step_with_tensor_ops(&c));
         }
         let diff = f64::try_from((&a.params.flat - &b.params.flat).abs().max()).unwrap();
         assert!(diff < 1e-6, "max |fused - tensor ops| = {diff}");
@@ -351,7 +355,7 @@ mod tests {
         opt.backward(&(&w * &target).sum(Kind::Float));
         let before = opt.clip_grad_norm(1.0);
         assert!((before - 5.0).abs() < 1e-5);
-        let after = f64::try_from(opt.grad.as_ref().unwrap().norm()).unwrap();
+        let after = f64::try_from(opt.grad.norm()).unwrap();
         assert!((after - 1.0).abs() < 1e-5, "clipped norm {after}");
     }
 }
