@@ -59,6 +59,7 @@ pub fn setup_torch(config: &Config) -> Result<Device> {
     if config.run.flush_denormals {
         flush_denormals();
     }
+    keep_freed_memory();
     tch::set_num_threads(threads as i32);
     tch::set_num_interop_threads(1);
     if let Device::Cuda(i) = device {
@@ -67,6 +68,21 @@ pub fn setup_torch(config: &Config) -> Result<Device> {
         }
     }
     Ok(device)
+}
+
+/// Makes glibc keep freed memory for reuse instead of handing it back to the kernel. By default
+/// blocks above 128 KiB (a [256, 256] activation, a [8192, 64] planner chunk) come from fresh
+/// `mmap`s or a heap trimmed as soon as 2x the last such block is free, so every forward pass
+/// page-faults its activations in again (a third of a candidate's planner forward at 1 thread).
+/// Fixed thresholds of 32 MiB (glibc's cap) for `mmap` and 1 GiB for trimming keep the working
+/// set mapped; the process holds at most its peak. A no-op off glibc.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds; it is safe to call at any time.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
 }
 
 /// Sets the calling thread's FTZ and DAZ bits (subnormal results and inputs become zero), as
