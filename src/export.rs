@@ -119,9 +119,8 @@ pub fn export_models(models: &mut [crate::dynamics::GaussianEnsemble], task: Tas
         let traced = tch::no_grad(|| {
             CModule::create_by_tracing("RedmCandidate", "forward", &inputs, &mut |x: &[Tensor]| {
                 let next = m.step_with_noise(&x[0], &x[1], &x[2]).select(0, 0).clamp_tensor(Some(&lo), Some(&hi));
-                let r = task.reward(&x[0], &x[1], &next).unsqueeze(-1);
-                let done = task.terminal(&next).to_kind(Kind::Float).unsqueeze(-1);
-                vec![Tensor::cat(&[next, r, done], -1)]
+                let (r, done) = task.outcome(&x[0], &x[1], &next);
+                vec![Tensor::cat(&[next, r.unsqueeze(-1), done.to_kind(Kind::Float).unsqueeze(-1)], -1)]
             })
         });
         // Saved before unfreezing: the module's constants are these very tensors.

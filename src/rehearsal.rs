@@ -456,8 +456,7 @@ fn rollout(models: &GaussianEnsemble, per_model: i64, draw: MemberDraw, who: Beh
             let lp = back(&gaussian_log_prob(&y, &mean, &log_std).sum_dim_intlist(-1, false, Kind::Float).view([n]));
             let s_next = task.clip_to_bounds(&back(&(s_m + &y * &scale).view([n, o])));
             let y = back(&y.view([n, o]));
-            let term = task.terminal(&s_next);
-            let rew = task.reward(&s, &act, &s_next);
+            let (rew, term) = task.outcome(&s, &act, &s_next);
             if context_len > 0 {
                 win.push(&transition_features(&s, &act, &s_next));
             }
@@ -489,8 +488,9 @@ fn branch_return(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor
     for (t, eps) in noise.iter().enumerate() {
         let act = who.act(task, &s, &win, t);
         let sn = task.clip_to_bounds(&model.step_with_noise(&s, &act, eps).select(0, 0));
-        ret += task.reward(&s, &act, &sn) * &alive * disc;
-        alive = &alive * task.terminal(&sn).logical_not().to_kind(Kind::Float);
+        let (rew, term) = task.outcome(&s, &act, &sn);
+        ret += rew * &alive * disc;
+        alive = &alive * term.logical_not().to_kind(Kind::Float);
         if matches!(who, Behaviour::Policy(_)) {
             win.push(&transition_features(&s, &act, &sn));
         }

@@ -242,14 +242,22 @@ impl Task {
 
     /// r(s, a, s') for a batch: `s`, `s_next` are [B, obs_dim], `a` is [B, act_dim] (the raw action
     /// the policy emitted, before the environment clips it). Returns [B] float32.
-    pub fn reward(self, _s: &Tensor, a: &Tensor, s_next: &Tensor) -> Tensor {
-        let terminal = self.terminal(s_next).to_kind(Kind::Float);
+    pub fn reward(self, s: &Tensor, a: &Tensor, s_next: &Tensor) -> Tensor {
+        self.outcome(s, a, s_next).0
+    }
+
+    /// The reward ([`Task::reward`], [B] float32) and the terminal flag ([`Task::terminal`], [B]
+    /// bool) of a batch of steps, the terminal function evaluated once for both (rollouts need
+    /// both at every step).
+    pub fn outcome(self, _s: &Tensor, a: &Tensor, s_next: &Tensor) -> (Tensor, Tensor) {
+        let done = self.terminal(s_next);
+        let terminal = done.to_kind(Kind::Float);
         let ctrl = |w: f64| a.square().sum_dim_intlist(-1, false, Kind::Float) * w;
         let forward = || {
             let p = self.forward_proxy().expect("locomotion task has a forward proxy");
             s_next.select(-1, p.velocity_index as i64).to_kind(Kind::Float) * p.weight
         };
-        match self {
+        let reward = match self {
             // Gymnasium v5: reward = 1 while not terminated, 0 on the terminating step.
             Task::InvertedPendulum => 1.0 - terminal,
             Task::MountainCar => terminal * 100.0 - a.select(-1, 0).square().to_kind(Kind::Float) * 0.1,
@@ -257,7 +265,8 @@ impl Task {
             Task::HalfCheetah => forward() - ctrl(0.1),
             // healthy_reward = is_healthy * 1.0, and unhealthy == terminal for these two.
             Task::Hopper | Task::Walker2d => forward() + (1.0 - terminal) - ctrl(1e-3),
-        }
+        };
+        (reward, done)
     }
 
     /// Terminal function on s' for a batch: [B] bool.
