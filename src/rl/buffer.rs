@@ -125,18 +125,21 @@ impl ReplayBuffer {
     pub fn gather(&self, idx: &Tensor, context_len: i64) -> Batch {
         let pick = |t: &Tensor| t.index_select(0, idx);
         let context = (context_len > 0).then(|| {
-            let (window, valid) = self.windows(idx, context_len, 0);
-            let (next_window, next_valid) = self.windows(idx, context_len, 1);
-            Context { window, valid, next_window, next_valid }
+            // The window before s' is the one before s shifted by this transition: gather the
+            // K + 1 transitions once and take both.
+            let (w, v) = self.windows(idx, context_len + 1);
+            let (first, last) = (|t: &Tensor| t.narrow(1, 0, context_len), |t: &Tensor| t.narrow(1, 1, context_len));
+            Context { window: first(&w), valid: first(&v), next_window: last(&w), next_valid: last(&v) }
         });
         Batch { obs: pick(&self.obs), act: pick(&self.act), rew: pick(&self.rew), next_obs: pick(&self.next_obs), terminated: pick(&self.terminated), context }
     }
 
-    /// Window of the K transitions before global index g + shift, for each slot in `idx`.
-    fn windows(&self, idx: &Tensor, k: i64, shift: i64) -> (Tensor, Tensor) {
+    /// Window of the k transitions up to and including global index g (g - k + 1 .. g), for each
+    /// slot in `idx`, with its validity (same episode, not yet overwritten).
+    fn windows(&self, idx: &Tensor, k: i64) -> (Tensor, Tensor) {
         let g = self.global.index_select(0, idx).unsqueeze(1);
         let start = self.episode_start.index_select(0, idx).unsqueeze(1);
-        let offsets = Tensor::arange_start(-k + shift, shift, (Kind::Int64, self.device)).unsqueeze(0);
+        let offsets = Tensor::arange_start(-k + 1, 1, (Kind::Int64, self.device)).unsqueeze(0);
         let gw = &g + offsets;
         let oldest = self.total - self.len;
         let valid = gw.ge_tensor(&start).logical_and(&gw.ge(oldest));
