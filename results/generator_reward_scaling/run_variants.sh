@@ -21,13 +21,16 @@ task=${TASK:-mountain-car}; schedule=${SCHEDULE:-short}
 case $task/$schedule in
   mountain-car/short) sched=(--set redm.e_model=60 --set redm.e_policy=10 --set redm.e_total=6)
     setting="mountain-car, E_model 60 / E_policy 10 / 6 iterations, fixed starts";;
-  mountain-car/table2) sched=(); setting="mountain-car, Table 2 (configs/mountain_car.toml), fixed starts";;
+  # The shipped config's planner horizon became 20 in session 27; the earlier table2 runs (planner 5)
+  # keep their own label and files (mc_fixed_starts_table2_{norm,rc5}_*).
+  mountain-car/table2) sched=(); setting="mountain-car, Table 2 (configs/mountain_car.toml as shipped, planner_horizon 20), fixed starts";;
   inverted-pendulum/short) sched=(--set redm.mirror_actions=true)
     setting="inverted-pendulum, kinematic + mirror (configs/inverted_pendulum_kinematic.toml)";;
   *) echo "TASK/SCHEDULE must be mountain-car/short, mountain-car/table2 or inverted-pendulum/short, not $task/$schedule" >&2; exit 2;;
 esac
 case $task in
-  mountain-car) config=mountain_car.toml; params=(2.0 2.5 3.0 3.5 4.0); eval_base=0; tag=mc_fixed_starts_$schedule;;
+  mountain-car) config=mountain_car.toml; params=(2.0 2.5 3.0 3.5 4.0); eval_base=0; tag=mc_fixed_starts_$schedule
+    [ "$schedule" = table2 ] && tag=mc_fixed_starts_table2_ph20_shipped;;
   inverted-pendulum) config=inverted_pendulum_kinematic.toml; params=(0.5 0.8 1.0 1.2 1.5); eval_base=20000; tag=ip_kinematic_mirror;;
 esac
 [ -f "$queue" ] || if [ -n "${JOBS:-}" ]; then tr ',' '\n' <<< "$JOBS"; else for s in 0 1 2 3 4; do for v in norm rc5; do echo "$v $s"; done; done; fi > "$queue"
