@@ -372,7 +372,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
 
     let mut sac = rehearsal::new_policy(config, device)?;
     if resume {
-        sac.load(&ck.join("policy.safetensors"))?;
+        rehearsal::resume_policy(&mut sac, &ck.join("policy.safetensors"))?;
     }
     let clip = (maple && cfg.value_clip).then(|| reward_clip(&t.rewards, cfg));
     sac.target_clip = clip.map(|(lo, hi)| (lo / (1.0 - config.sac.gamma), hi / (1.0 - config.sac.gamma)));

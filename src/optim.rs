@@ -222,6 +222,45 @@ impl Adam {
         self.backward(loss);
         self.step();
     }
+
+    /// Checkpoint entries `{role}.exp_avg`, `{role}.exp_avg_sq` (the moments themselves, so a
+    /// checkpoint load fills them in place) and `{role}.steps` (a copy of the step count, which
+    /// [`Adam::restore_steps`] takes back after a load).
+    fn state_entries(&self, role: &str) -> [(String, Tensor); 3] {
+        [
+            (format!("{role}.exp_avg"), self.exp_avg.shallow_clone()),
+            (format!("{role}.exp_avg_sq"), self.exp_avg_sq.shallow_clone()),
+            (format!("{role}.steps"), Tensor::from_slice(&[self.steps as i64])),
+        ]
+    }
+
+    /// Sets the step count (bias correction) from entries of [`Adam::state_entries`] that a
+    /// checkpoint load has filled.
+    fn restore_steps(&mut self, entries: &[(String, Tensor); 3]) -> Result<()> {
+        let steps = i64::try_from(&entries[2].1)?;
+        self.steps = i32::try_from(steps).map_err(|_| anyhow::anyhow!("`{}` = {steps}: not a step count", entries[2].0))?;
+        Ok(())
+    }
+}
+
+/// Several optimisers' [`Adam::state_entries`], saved and loaded beside a learner's networks.
+pub struct OptimState(Vec<[(String, Tensor); 3]>);
+
+impl OptimState {
+    pub fn of(opts: &[(&str, &Adam)]) -> OptimState {
+        OptimState(opts.iter().map(|(role, o)| o.state_entries(role)).collect())
+    }
+
+    /// The entries as `checkpoint::save`/`load` take them.
+    pub fn entries(&self) -> Vec<(&str, &Tensor)> {
+        self.0.iter().flatten().map(|(n, t)| (n.as_str(), t)).collect()
+    }
+
+    /// After a load that filled the entries: the step counts back into the optimisers (same order
+    /// as [`OptimState::of`]).
+    pub fn restore_steps(&self, opts: &mut [&mut Adam]) -> Result<()> {
+        opts.iter_mut().zip(&self.0).try_for_each(|(o, e)| o.restore_steps(e))
+    }
 }
 
 #[cfg(test)]

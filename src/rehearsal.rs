@@ -973,6 +973,15 @@ fn load_models(dir: &Path, n: usize, task: Task, cfg: &RedmConfig, device: Devic
         .collect()
 }
 
+/// The policy of a checkpoint a run resumes from, optimiser states included where the file has
+/// them (older checkpoints lack them: their Adam restarts, and a line says so).
+pub(crate) fn resume_policy(sac: &mut Sac, path: &Path) -> Result<()> {
+    if !sac.load(path)? {
+        eprintln!("{}: no optimiser state in this checkpoint (written by an older redm); Adam restarts", path.display());
+    }
+    Ok(())
+}
+
 pub(crate) fn load_state(ck: &Path) -> Result<TrainState> {
     let path = ck.join("state.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no checkpoint", path.display()))?;
@@ -1036,7 +1045,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         crate::run::prune_metrics(&run.path, "iteration", state.iterations as f64)?;
         // The final selection is redone at the end.
         crate::run::prune_metrics(&run.path, "snapshot", -1.0)?;
-        sac.load(&ck.join("policy.safetensors"))?;
+        resume_policy(&mut sac, &ck.join("policy.safetensors"))?;
         models = load_models(&ck.join("models"), state.iterations, task, cfg, device)?;
         random_models = load_models(&ck.join("random_models"), state.iterations, task, cfg, device)?;
         eprintln!("resuming {} after iteration {}", run.path.display(), state.iterations);

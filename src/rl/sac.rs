@@ -13,7 +13,7 @@ use crate::encoder::{ContextEncoder, EncoderConfig};
 use crate::eval::{evaluate, ContextActor, EvalResult};
 use crate::gym::{Env, GymEnv, Step};
 use crate::nn::{TanhGaussianActor, TwinQ};
-use crate::optim::{polyak_update, Adam, AdamConfig, FlatParams};
+use crate::optim::{polyak_update, Adam, AdamConfig, FlatParams, OptimState};
 use crate::record;
 use crate::rl::buffer::{Batch, ReplayBuffer};
 use crate::rl::{log_eval, OnlineReport, OnlineSpec};
@@ -236,17 +236,29 @@ impl Sac {
         stats
     }
 
-    /// Networks, targets, log α and the update counter in one safetensors file.
+    /// Networks, targets, log α, the update counter and the three optimisers' states in one
+    /// safetensors file.
     pub fn save(&self, path: &Path) -> Result<()> {
         let updates = Tensor::from_slice(&[self.updates as i64]);
-        checkpoint::save(path, &self.stores(), &[("updates", &updates)])
+        let opt = self.optim_state();
+        checkpoint::save(path, &self.stores(), &[&[("updates", &updates)][..], &opt.entries()].concat())
     }
 
-    pub fn load(&mut self, path: &Path) -> Result<()> {
+    /// Loads what [`Sac::save`] wrote; returns whether the file had the optimiser states (files
+    /// from before they were saved load without, and Adam restarts).
+    pub fn load(&mut self, path: &Path) -> Result<bool> {
         let updates = Tensor::zeros([1], (Kind::Int64, Device::Cpu));
-        checkpoint::load(path, &self.stores(), &[("updates", &updates)])?;
+        let opt = self.optim_state();
+        let restored = checkpoint::load(path, &self.stores(), &[("updates", &updates)], &opt.entries())?;
+        if restored {
+            opt.restore_steps(&mut [&mut self.actor_opt, &mut self.critic_opt, &mut self.alpha_opt])?;
+        }
         self.updates = i64::try_from(&updates)? as u64;
-        Ok(())
+        Ok(restored)
+    }
+
+    fn optim_state(&self) -> OptimState {
+        OptimState::of(&[("actor_opt", &self.actor_opt), ("critic_opt", &self.critic_opt), ("alpha_opt", &self.alpha_opt)])
     }
 
     fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
@@ -374,7 +386,7 @@ mod tests {
             let p = d.path().join("sac.safetensors");
             sac.save(&p).unwrap();
             let mut other = Sac::new(3, 1, 2.0, &cfg, enc.as_ref(), Device::Cpu).unwrap();
-            other.load(&p).unwrap();
+            assert!(other.load(&p).unwrap(), "the optimiser states were not restored");
             assert_eq!(other.updates, 5);
             assert_eq!(other.alpha(), sac.alpha());
             let b = buf.sample(16, sac.context_len);
@@ -383,6 +395,27 @@ mod tests {
             let a2 = other.act(&b.obs, win, true);
             assert!(bool::try_from(a1.allclose(&a2, 0.0, 0.0, false)).unwrap());
             assert!(bool::try_from(a1.abs().le(2.0).all()).unwrap());
+
+            // Resuming is exact: the same updates after the load give the same networks as
+            // without the save (Adam's moments and bias correction carried over).
+            for learner in [&mut sac, &mut other] {
+                tch::manual_seed(7);
+                for _ in 0..3 {
+                    learner.update(&buf);
+                }
+            }
+            for (vs_a, vs_b) in [(&sac.actor_vs, &other.actor_vs), (&sac.critic_vs, &other.critic_vs), (&sac.alpha_vs, &other.alpha_vs)] {
+                for (name, t) in vs_a.variables() {
+                    assert!(t.equal(&vs_b.variables()[&name]), "{name} differs after resumed updates");
+                }
+            }
+
+            // A file written before optimiser states were saved still loads.
+            let old = d.path().join("old.safetensors");
+            checkpoint::save(&old, &sac.stores(), &[("updates", &Tensor::from_slice(&[5i64]))]).unwrap();
+            let mut fresh = Sac::new(3, 1, 2.0, &cfg, enc.as_ref(), Device::Cpu).unwrap();
+            assert!(!fresh.load(&old).unwrap());
+            assert_eq!(fresh.updates, 5);
         }
     }
 

@@ -13,7 +13,7 @@ use crate::datasets::OfflineTensors;
 use crate::eval::{evaluate, Actor};
 use crate::gym::Env;
 use crate::nn::{Activation, LinearInit, Mlp, TwinQ};
-use crate::optim::{polyak_update, Adam, AdamConfig, FlatParams};
+use crate::optim::{polyak_update, Adam, AdamConfig, FlatParams, OptimState};
 use crate::record;
 use crate::rl::buffer::Batch;
 use crate::run::RunDir;
@@ -220,18 +220,31 @@ impl Td3Bc {
         tch::no_grad(|| self.critic.forward(&self.normalise(obs), act).0)
     }
 
-    /// Networks, targets, the normaliser and the update counter in one safetensors file.
+    /// Networks, targets, the normaliser, the update counter and both optimisers' states in one
+    /// safetensors file.
     pub fn save(&self, path: &Path) -> Result<()> {
         let updates = Tensor::from_slice(&[self.updates as i64]);
-        checkpoint::save(path, &self.stores(), &[("obs_mean", &self.obs_mean), ("obs_std", &self.obs_std), ("updates", &updates)])
+        let opt = self.optim_state();
+        checkpoint::save(path, &self.stores(), &[&[("obs_mean", &self.obs_mean), ("obs_std", &self.obs_std), ("updates", &updates)][..], &opt.entries()].concat())
     }
 
-    pub fn load(&mut self, path: &Path) -> Result<()> {
+    /// Loads what [`Td3Bc::save`] wrote; returns whether the file had the optimiser states (files
+    /// from before they were saved load without, and Adam restarts).
+    pub fn load(&mut self, path: &Path) -> Result<bool> {
         let updates = Tensor::zeros([1], (Kind::Int64, Device::Cpu));
-        checkpoint::load(path, &self.stores(), &[("obs_mean", &self.obs_mean), ("obs_std", &self.obs_std), ("updates", &updates)])?;
+        let opt = self.optim_state();
+        let restored = checkpoint::load(path, &self.stores(), &[("obs_mean", &self.obs_mean), ("obs_std", &self.obs_std), ("updates", &updates)], &opt.entries())?;
+        if restored {
+            opt.restore_steps(&mut [&mut self.actor_opt, &mut self.critic_opt])?;
+        }
         self.updates = i64::try_from(&updates)? as u64;
-        Ok(())
+        Ok(restored)
     }
+
+    fn optim_state(&self) -> OptimState {
+        OptimState::of(&[("actor_opt", &self.actor_opt), ("critic_opt", &self.critic_opt)])
+    }
+
 
     fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
         [("actor", &self.actor_vs), ("actor_target", &self.actor_target_vs), ("critic", &self.critic_vs), ("critic_target", &self.critic_target_vs)]
