@@ -67,7 +67,7 @@ pub fn load(path: &Path, stores: &[(&str, &nn::VarStore)], extra: &[(&str, &Tens
     let present = optional.iter().filter(|(n, _)| tensors.contains_key(*n)).count();
     if present > 0 && present < optional.len() {
         let absent: Vec<&str> = optional.iter().map(|(n, _)| *n).filter(|n| !tensors.contains_key(*n)).collect();
-        bail!("{}: checkpoint has {present} of the {} optimiser-state tensors (lacks e.g. {:?}): a damaged or foreign file", path.display(), optional.len(), &absent[..absent.len().min(3)]);
+        bail!("{}: checkpoint has {present} of the {} optional tensors (optimiser state; lacks e.g. {:?}): a damaged or foreign file", path.display(), optional.len(), &absent[..absent.len().min(3)]);
     }
     let restored = present > 0;
     if restored {

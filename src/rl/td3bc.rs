@@ -245,7 +245,6 @@ impl Td3Bc {
         OptimState::of(&[("actor_opt", &self.actor_opt), ("critic_opt", &self.critic_opt)])
     }
 
-
     fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
         [("actor", &self.actor_vs), ("actor_target", &self.actor_target_vs), ("critic", &self.critic_vs), ("critic_target", &self.critic_target_vs)]
     }
