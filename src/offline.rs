@@ -210,9 +210,9 @@ pub struct OfflineResult {
 }
 
 /// Checkpoint after an epoch: the supervised ensemble, the candidate sets (`models/set_000` the
-/// elites, then one file per generated candidate), the policy, and the state last, so a kill at
-/// any moment leaves the previous epoch's checkpoint loadable.
-fn save_checkpoint(dir: &Path, ensemble: &GaussianEnsemble, candidates: &[GaussianEnsemble], vouched: usize, sac: &Sac, state: &TrainState) -> Result<()> {
+/// elites, then one file per generated candidate), the synthetic-rollout buffer, the policy, and
+/// the state last, so a kill at any moment leaves the previous epoch's checkpoint loadable.
+fn save_checkpoint(dir: &Path, ensemble: &GaussianEnsemble, candidates: &[GaussianEnsemble], vouched: usize, model_buf: &ReplayBuffer, sac: &Sac, state: &TrainState) -> Result<()> {
     let ck = dir.join("checkpoints");
     std::fs::create_dir_all(ck.join("models"))?;
     let ens = ck.join("ensemble.safetensors");
@@ -224,6 +224,7 @@ fn save_checkpoint(dir: &Path, ensemble: &GaussianEnsemble, candidates: &[Gaussi
     for (i, m) in candidates.iter().enumerate().skip(vouched) {
         m.save(&ck.join("models").join(format!("set_{i:03}.safetensors")))?;
     }
+    model_buf.save(&ck.join("buffer.safetensors"))?;
     sac.save(&ck.join("policy.safetensors"))?;
     crate::checkpoint::write_atomic(&ck.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())
 }
@@ -315,8 +316,8 @@ pub fn load_td3bc(config: &Config, run_dir: &Path, device: Device) -> Result<Td3
 
 /// ReDM-o, MAPLE or MOPO (by `config.offline.algo`) on `config.offline.dataset`. `resume`:
 /// continue the run in `run` from its last checkpoint (every epoch is one). A resumed run keeps
-/// its fitted ensemble, candidates, planner and policy; its synthetic-rollout buffer, which the
-/// checkpoint does not hold, is refilled by the restored policy, and Adam restarts.
+/// its fitted ensemble, candidates, planner, policy with its optimisers, and synthetic-rollout
+/// buffer, so it continues as the uninterrupted run would have.
 pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Result<OfflineResult> {
     let task = config.run.task;
     let cfg = &config.offline;
@@ -398,12 +399,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     let draw = if cfg.algo == OfflineAlgo::Mopo { MemberDraw::PerStep } else { MemberDraw::PerTrajectory };
     let draw_starts = || t.obs.index_select(0, &Tensor::randint(t.obs.size()[0], [cfg.rollout_batch], (Kind::Int64, device)));
     if resume {
-        // As many rollout batches as the lost buffer held (up to its capacity).
-        let batches = done.min((cfg.model_buffer / (cfg.rollout_batch * cfg.horizon()).max(1)) as usize);
-        tch::manual_seed(config.run.seed as i64 * 1_000_003 - 1);
-        for _ in 0..batches {
-            rehearsal::add_model_rollouts(task, &sac, &mut model_buf, &set, draw, &draw_starts(), cfg.horizon(), Some(&penalty));
-        }
+        rehearsal::resume_buffer(&mut model_buf, &ck)?;
     }
     let mut eval_env = GymEnv::for_task(task, config.run.param)?;
     let mut evals = Vec::new();
@@ -455,7 +451,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         let vouched = if state.iterations == 0 { 0 } else { 1 + generation_epochs(cfg, state.iterations) };
         state.iterations = epoch;
         state.config_hash = config.hash();
-        save_checkpoint(&run.path, &ensemble, &candidates, vouched, &sac, &state)?;
+        save_checkpoint(&run.path, &ensemble, &candidates, vouched, &model_buf, &sac, &state)?;
         bar.inc(1);
     }
     bar.finish_and_clear();

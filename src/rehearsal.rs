@@ -198,6 +198,10 @@ pub struct RedmConfig {
     /// maximises, judged on one set for all iterations. It uses no real data; every iteration's
     /// score is logged (`selection.csv`) either way.
     pub final_policy: FinalPolicy,
+    /// Steps of each rollout that scores an iteration's policy on the final candidate set
+    /// (`selection.csv`, `best-in-candidates`); H by default. Longer rollouts let a score see what
+    /// H steps cannot, e.g. whether pushing reaches MountainCar's goal.
+    pub selection_horizon: i64,
     /// PPO of model generation (the model is the agent).
     pub generator: PpoConfig,
 }
@@ -234,6 +238,7 @@ impl Default for RedmConfig {
             objective: Objective::Eq3,
             eval_every: 1,
             final_policy: FinalPolicy::Last,
+            selection_horizon: 20,
             generator: PpoConfig { lr: 1e-3, anneal_lr: false, update_epochs: 5, minibatches: 4, hidden: vec![64, 64], ..PpoConfig::default() },
         }
     }
@@ -245,7 +250,7 @@ impl RedmConfig {
         if n != 1 && n != task.obs_dim() {
             bail!("key `redm.init_scale`: expected 1 or {} values for {task}, got {n}", task.obs_dim());
         }
-        for (k, v) in [("horizon", self.horizon), ("planner_trajectories", self.planner_trajectories), ("planner_horizon", self.planner_horizon), ("generation_rollouts", self.generation_rollouts), ("policy_rollouts", self.policy_rollouts), ("rc_samples", self.rc_samples), ("rc_horizon", self.rc_horizon)] {
+        for (k, v) in [("horizon", self.horizon), ("planner_trajectories", self.planner_trajectories), ("planner_horizon", self.planner_horizon), ("generation_rollouts", self.generation_rollouts), ("policy_rollouts", self.policy_rollouts), ("rc_samples", self.rc_samples), ("rc_horizon", self.rc_horizon), ("selection_horizon", self.selection_horizon)] {
             if v < 1 {
                 bail!("key `redm.{k}`: expected at least 1, got {v}");
             }
@@ -946,7 +951,7 @@ impl TrainState {
     }
 }
 
-fn save_checkpoint(dir: &Path, sac: &Sac, models: &[GaussianEnsemble], random_models: &[GaussianEnsemble], state: &TrainState) -> Result<()> {
+fn save_checkpoint(dir: &Path, sac: &Sac, buffer: &ReplayBuffer, models: &[GaussianEnsemble], random_models: &[GaussianEnsemble], state: &TrainState) -> Result<()> {
     let ck = dir.join("checkpoints");
     std::fs::create_dir_all(ck.join("models"))?;
     std::fs::create_dir_all(ck.join("random_models"))?;
@@ -959,6 +964,7 @@ fn save_checkpoint(dir: &Path, sac: &Sac, models: &[GaussianEnsemble], random_mo
             }
         }
     }
+    buffer.save(&ck.join("buffer.safetensors"))?;
     sac.save(&ck.join("policy.safetensors"))?;
     write_atomic(&ck.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())
 }
@@ -980,6 +986,18 @@ pub(crate) fn resume_policy(sac: &mut Sac, path: &Path) -> Result<()> {
         eprintln!("{}: no optimiser state in this checkpoint (written by an older redm); Adam restarts", path.display());
     }
     Ok(())
+}
+
+/// The replay buffer of a checkpoint a run resumes from (`checkpoints/buffer.safetensors`); older
+/// checkpoints have none, and their buffer restarts empty (a line says so).
+pub(crate) fn resume_buffer(buffer: &mut ReplayBuffer, ck: &Path) -> Result<()> {
+    let path = ck.join("buffer.safetensors");
+    if path.exists() {
+        buffer.load(&path)
+    } else {
+        eprintln!("{}: no replay buffer in this checkpoint (written by an older redm); it restarts empty", ck.display());
+        Ok(())
+    }
 }
 
 pub(crate) fn load_state(ck: &Path) -> Result<TrainState> {
@@ -1051,6 +1069,9 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         eprintln!("resuming {} after iteration {}", run.path.display(), state.iterations);
     }
     let mut buffer = ReplayBuffer::new(cfg.buffer_size, task.obs_dim() as i64, task.act_dim() as i64, device);
+    if resume {
+        resume_buffer(&mut buffer, &ck)?;
+    }
     let mut metrics: MetricsWriter = run.metrics()?;
     let mut eval_env = if cfg.eval_every > 0 { Some(GymEnv::for_task(task, config.run.param)?) } else { None };
     let bar = crate::run::progress(cfg.e_total as u64, "redm");
@@ -1089,7 +1110,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         metrics.log("model_returns", &record! {"iteration" => k + 1, "returns" => pol.return_per_model})?;
         state.iterations = k + 1;
         state.config_hash = config.hash();
-        save_checkpoint(&run.path, &sac, &models, &random_models, &state)?;
+        save_checkpoint(&run.path, &sac, &buffer, &models, &random_models, &state)?;
         let snap = snapshot_path(&run.path, k + 1);
         std::fs::create_dir_all(snap.parent().expect("snapshots dir"))?;
         std::fs::copy(ck.join("policy.safetensors"), &snap).with_context(|| format!("writing {}", snap.display()))?;
@@ -1129,7 +1150,7 @@ fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsembl
         }
         candidate.load(&path)?;
         tch::manual_seed(config.run.seed as i64 * 1_000_003 - 3);
-        let returns = returns_in_models(&set, &candidate, task, &starts, cfg.horizon);
+        let returns = returns_in_models(&set, &candidate, task, &starts, cfg.selection_horizon);
         let mean_return = mean(&returns);
         if mean_return > best.0 {
             best = (mean_return, k);

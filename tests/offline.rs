@@ -193,3 +193,43 @@ fn killed_offline_run_resumes_with_its_history() {
     assert_eq!(jsonl.lines().filter(|l| l.contains("\"stream\":\"planner\"")).count(), 1);
     assert!(run.join("export/policy.pt").exists());
 }
+
+/// A ReDM-o run stopped after epoch 3 and resumed to epoch 4 ends as the run that never stopped:
+/// the same epoch-4 metrics and policy (the checkpoint holds the synthetic-rollout buffer and the
+/// optimisers; every epoch reseeds).
+#[test]
+fn stopped_offline_run_resumes_exactly() {
+    let d = tempfile::tempdir().unwrap();
+    let o = redm(&["collect", "--task", "inverted-pendulum", "--kind", "random", "--out", "ip.hdf5", "--set", "collect.size=1500", "--quiet"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let data = d.path().join("ip.hdf5");
+    let train = |cwd: &Path, epochs: &str| {
+        std::fs::create_dir_all(cwd).unwrap();
+        let mut args = vec!["train", "--task", "inverted-pendulum", "--dataset", data.to_str().unwrap(), "--algo", "redm-o", "--seed", "3"];
+        args.extend(TINY);
+        args.extend(["--set", "offline.generation_interval=2", "--set", "offline.eval_every=2", "--set", epochs]);
+        let o = redm(&args, cwd);
+        assert!(o.status.success(), "{}", text(&o));
+        std::fs::read_dir(cwd.join("runs/inverted-pendulum/redm-o")).unwrap().next().unwrap().unwrap().path()
+    };
+    let a = train(&d.path().join("straight"), "offline.epochs=4");
+    let b = train(&d.path().join("stopped"), "offline.epochs=3");
+    let o = redm(&["train", "--resume", b.to_str().unwrap(), "--set", "offline.epochs=4", "--quiet", "--threads", "1"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+
+    let last_row = |run: &Path| {
+        let text = std::fs::read_to_string(run.join("epoch.csv")).unwrap();
+        let header: Vec<String> = text.lines().next().unwrap().split(',').map(String::from).collect();
+        let last: Vec<String> = text.lines().last().unwrap().split(',').map(String::from).collect();
+        header.into_iter().zip(last).filter(|(c, _)| !common::is_timing(c)).collect::<Vec<_>>()
+    };
+    assert_eq!(last_row(&a), last_row(&b), "epoch 4 of the resumed run differs from the uninterrupted one");
+    let tensors = |run: &Path| {
+        let mut t = tch::Tensor::read_safetensors(run.join("checkpoints/policy.safetensors")).unwrap();
+        t.sort_by(|x, y| x.0.cmp(&y.0));
+        t
+    };
+    for ((name, x), (_, y)) in tensors(&a).iter().zip(&tensors(&b)) {
+        assert!(x.equal(y), "policy tensor {name} differs after the resume");
+    }
+}

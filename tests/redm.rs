@@ -216,6 +216,49 @@ fn killed_run_resumes_with_its_history() {
     assert_eq!(state["architecture"]["sac.hidden"], serde_json::json!([256, 256]));
 }
 
+/// Stopping after iteration 1 and resuming gives the run that never stopped: the same metrics of
+/// iteration 2 and the same policy, networks and optimiser state alike (the checkpoint holds the
+/// policy's Adam moments and the replay buffer; every iteration reseeds).
+#[test]
+fn resumed_run_continues_exactly() {
+    let d = tempfile::tempdir().unwrap();
+    let train = |cwd: &Path, extra: &[&str]| {
+        std::fs::create_dir_all(cwd).unwrap();
+        let mut args = extra.to_vec();
+        args.extend(["--threads", "1"]);
+        args.extend(TINY);
+        let o = redm(&args, cwd);
+        assert!(o.status.success(), "{}", text(&o));
+    };
+    let first = ["train", "--task", "inverted-pendulum", "--seed", "4"];
+    let (straight, stopped) = (d.path().join("straight"), d.path().join("stopped"));
+    train(&straight, &[&first[..], &["--set", "redm.e_total=2"]].concat());
+    train(&stopped, &[&first[..], &["--set", "redm.e_total=1"]].concat());
+    let run_of = |cwd: &Path| std::fs::read_dir(cwd.join("runs/inverted-pendulum/redm")).unwrap().next().unwrap().unwrap().path();
+    let (a, b) = (run_of(&straight), run_of(&stopped));
+    assert!(b.join("checkpoints/buffer.safetensors").exists());
+    train(&stopped, &["train", "--resume", b.to_str().unwrap(), "--set", "redm.e_total=2"]);
+
+    let rows = |run: &Path| {
+        let text = std::fs::read_to_string(run.join("iteration.csv")).unwrap();
+        let header: Vec<String> = text.lines().next().unwrap().split(',').map(String::from).collect();
+        let last: Vec<String> = text.lines().last().unwrap().split(',').map(String::from).collect();
+        header.into_iter().zip(last).filter(|(c, _)| !common::is_timing(c)).collect::<Vec<_>>()
+    };
+    assert_eq!(rows(&a), rows(&b), "iteration 2 of the resumed run differs from the uninterrupted one");
+    let tensors = |run: &Path| {
+        let mut t = tch::Tensor::read_safetensors(run.join("checkpoints/policy.safetensors")).unwrap();
+        t.sort_by(|x, y| x.0.cmp(&y.0));
+        t
+    };
+    let (ta, tb) = (tensors(&a), tensors(&b));
+    assert_eq!(ta.len(), tb.len());
+    for ((na, x), (nb, y)) in ta.iter().zip(&tb) {
+        assert_eq!(na, nb);
+        assert!(x.equal(y), "policy tensor {na} differs after the resume");
+    }
+}
+
 /// `redm finetune` continues SAC on a rehearsed policy with real episodes (mixed with rehearsal
 /// rollouts here), records its parent and exports the result; the quick Figure 3 experiment runs.
 #[test]

@@ -4,6 +4,8 @@
 //! follows it (for the critic's target), with padding masks at episode starts.
 
 use crate::encoder::transition_features;
+use anyhow::{bail, Result};
+use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
 pub struct ReplayBuffer {
@@ -151,6 +153,40 @@ impl ReplayBuffer {
         (feats, valid)
     }
 
+    /// Writes the whole buffer (slots, episode bookkeeping, counters) to a safetensors file, so a
+    /// resumed run samples from what the uninterrupted one would have.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let counters = Tensor::from_slice(&[self.len, self.total, self.current_start]);
+        crate::checkpoint::save(path, &[], &self.entries(&counters))
+    }
+
+    /// Reads a file of [`ReplayBuffer::save`] into this buffer, which must have the same capacity
+    /// and dims (a differing `buffer_size` is named by the shape check).
+    pub fn load(&mut self, path: &Path) -> Result<()> {
+        let counters = Tensor::zeros([3], (Kind::Int64, Device::Cpu));
+        crate::checkpoint::load(path, &[], &self.entries(&counters), &[])?;
+        let c = Vec::<i64>::try_from(&counters)?;
+        let (len, total, current_start) = (c[0], c[1], c[2]);
+        if !(0..=self.capacity).contains(&len) || total < len || !(0..=total).contains(&current_start) {
+            bail!("{}: replay-buffer counters len {len}, total {total}, episode start {current_start} do not fit a buffer of {} slots", path.display(), self.capacity);
+        }
+        (self.len, self.total, self.current_start) = (len, total, current_start);
+        Ok(())
+    }
+
+    fn entries<'a>(&'a self, counters: &'a Tensor) -> [(&'static str, &'a Tensor); 8] {
+        [
+            ("obs", &self.obs),
+            ("act", &self.act),
+            ("rew", &self.rew),
+            ("next_obs", &self.next_obs),
+            ("terminated", &self.terminated),
+            ("global", &self.global),
+            ("episode_start", &self.episode_start),
+            ("counters", counters),
+        ]
+    }
+
     /// All stored transitions in storage order: (obs, act, rew, next_obs, terminated).
     pub fn contents(&self) -> (Tensor, Tensor, Tensor, Tensor, Tensor) {
         let n = self.len;
@@ -205,5 +241,42 @@ mod tests {
         let c = b.gather(&Tensor::from_slice(&[1i64]), 2).context.unwrap();
         let w: Vec<f32> = Vec::try_from(c.window.select(2, 0).reshape([-1])).unwrap();
         assert_eq!(w, [3.0, 4.0]);
+    }
+
+    #[test]
+    fn save_load_keeps_slots_windows_and_the_open_episode() {
+        let fill = |b: &mut ReplayBuffer, from: i32, to: i32| {
+            for i in from..to {
+                b.push(&row(i as f32, 2), &row(0.1 * i as f32, 1), &Tensor::from_slice(&[i as f32]), &row(i as f32 + 1.0, 2), &Tensor::from_slice(&[0.0f32]), i % 4 == 3);
+            }
+        };
+        // Wrapped (10 transitions in 6 slots) with an episode still open (transitions 8, 9).
+        let mut a = ReplayBuffer::new(6, 2, 1, Device::Cpu);
+        fill(&mut a, 0, 10);
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("buffer.safetensors");
+        a.save(&p).unwrap();
+        let mut b = ReplayBuffer::new(6, 2, 1, Device::Cpu);
+        b.load(&p).unwrap();
+        // More transitions after the load continue the open episode in both.
+        fill(&mut a, 10, 13);
+        fill(&mut b, 10, 13);
+        assert_eq!((a.len(), a.total, a.current_start), (b.len(), b.total, b.current_start));
+        let all = Tensor::arange(6, (Kind::Int64, Device::Cpu));
+        let (x, y) = (a.gather(&all, 3), b.gather(&all, 3));
+        for (u, v) in [(&x.obs, &y.obs), (&x.act, &y.act), (&x.rew, &y.rew), (&x.next_obs, &y.next_obs)] {
+            assert!(u.equal(v));
+        }
+        let (cx, cy) = (x.context.unwrap(), y.context.unwrap());
+        assert!(cx.window.equal(&cy.window) && cx.valid.equal(&cy.valid) && cx.next_window.equal(&cy.next_window));
+        // Transition 11's window (8, 9, 10) reaches back into the episode open at the save.
+        let slot = Tensor::from_slice(&[11i64 % 6]);
+        let v: Vec<bool> = Vec::try_from(b.gather(&slot, 3).context.unwrap().valid.reshape([-1])).unwrap();
+        assert_eq!(v, [true, true, true]);
+
+        // Another capacity is refused with the file and the tensor named.
+        let mut c = ReplayBuffer::new(8, 2, 1, Device::Cpu);
+        let err = format!("{:#}", c.load(&p).unwrap_err());
+        assert!(err.contains("buffer.safetensors") && err.contains("`obs`"), "{err}");
     }
 }
