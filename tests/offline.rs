@@ -217,19 +217,7 @@ fn stopped_offline_run_resumes_exactly() {
     let o = redm(&["train", "--resume", b.to_str().unwrap(), "--set", "offline.epochs=4", "--quiet", "--threads", "1"], d.path());
     assert!(o.status.success(), "{}", text(&o));
 
-    let last_row = |run: &Path| {
-        let text = std::fs::read_to_string(run.join("epoch.csv")).unwrap();
-        let header: Vec<String> = text.lines().next().unwrap().split(',').map(String::from).collect();
-        let last: Vec<String> = text.lines().last().unwrap().split(',').map(String::from).collect();
-        header.into_iter().zip(last).filter(|(c, _)| !common::is_timing(c)).collect::<Vec<_>>()
-    };
-    assert_eq!(last_row(&a), last_row(&b), "epoch 4 of the resumed run differs from the uninterrupted one");
-    let tensors = |run: &Path| {
-        let mut t = tch::Tensor::read_safetensors(run.join("checkpoints/policy.safetensors")).unwrap();
-        t.sort_by(|x, y| x.0.cmp(&y.0));
-        t
-    };
-    for ((name, x), (_, y)) in tensors(&a).iter().zip(&tensors(&b)) {
-        assert!(x.equal(y), "policy tensor {name} differs after the resume");
-    }
+    let rows = |run: &Path| common::last_row_without_timing(&run.join("epoch.csv"));
+    assert_eq!(rows(&a), rows(&b), "epoch 4 of the resumed run differs from the uninterrupted one");
+    common::assert_same_policy(&a, &b);
 }

@@ -239,24 +239,9 @@ fn resumed_run_continues_exactly() {
     assert!(b.join("checkpoints/buffer.safetensors").exists());
     train(&stopped, &["train", "--resume", b.to_str().unwrap(), "--set", "redm.e_total=2"]);
 
-    let rows = |run: &Path| {
-        let text = std::fs::read_to_string(run.join("iteration.csv")).unwrap();
-        let header: Vec<String> = text.lines().next().unwrap().split(',').map(String::from).collect();
-        let last: Vec<String> = text.lines().last().unwrap().split(',').map(String::from).collect();
-        header.into_iter().zip(last).filter(|(c, _)| !common::is_timing(c)).collect::<Vec<_>>()
-    };
+    let rows = |run: &Path| common::last_row_without_timing(&run.join("iteration.csv"));
     assert_eq!(rows(&a), rows(&b), "iteration 2 of the resumed run differs from the uninterrupted one");
-    let tensors = |run: &Path| {
-        let mut t = tch::Tensor::read_safetensors(run.join("checkpoints/policy.safetensors")).unwrap();
-        t.sort_by(|x, y| x.0.cmp(&y.0));
-        t
-    };
-    let (ta, tb) = (tensors(&a), tensors(&b));
-    assert_eq!(ta.len(), tb.len());
-    for ((na, x), (nb, y)) in ta.iter().zip(&tb) {
-        assert_eq!(na, nb);
-        assert!(x.equal(y), "policy tensor {na} differs after the resume");
-    }
+    common::assert_same_policy(&a, &b);
 }
 
 /// `redm finetune` continues SAC on a rehearsed policy with real episodes (mixed with rehearsal

@@ -34,3 +34,26 @@ pub fn csv_column(path: &Path, name: &str) -> Vec<String> {
 pub fn is_timing(column: &str) -> bool {
     column.ends_with("_seconds") || column == "wall_s" || column == "peak_rss_mib"
 }
+
+/// (column, value) pairs of the last row of a metrics CSV, timing columns left out.
+pub fn last_row_without_timing(path: &Path) -> Vec<(String, String)> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    let header = text.lines().next().unwrap_or("").split(',').map(String::from);
+    let last = text.lines().last().unwrap_or("").split(',').map(String::from);
+    header.zip(last).filter(|(c, _)| !is_timing(c)).collect()
+}
+
+/// Panics unless the `checkpoints/policy.safetensors` of two runs hold the same tensors, bit for bit.
+pub fn assert_same_policy(a: &Path, b: &Path) {
+    let tensors = |run: &Path| {
+        let mut t = tch::Tensor::read_safetensors(run.join("checkpoints/policy.safetensors")).unwrap();
+        t.sort_by(|x, y| x.0.cmp(&y.0));
+        t
+    };
+    let (ta, tb) = (tensors(a), tensors(b));
+    let names = |t: &[(String, tch::Tensor)]| t.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&ta), names(&tb), "the two policies have different entries");
+    for ((name, x), (_, y)) in ta.iter().zip(&tb) {
+        assert!(x.equal(y), "policy tensor {name} differs after the resume");
+    }
+}
