@@ -199,8 +199,8 @@ pub struct RedmConfig {
     /// score is logged (`selection.csv`) either way.
     pub final_policy: FinalPolicy,
     /// Steps of each rollout that scores an iteration's policy on the final candidate set
-    /// (`selection.csv`, `best-in-candidates`); 20 (= H) by default. Longer rollouts let a score see what
-    /// H steps cannot, e.g. whether pushing reaches MountainCar's goal.
+    /// (`selection.csv`, `best-in-candidates`); 20 (= H) by default. Longer rollouts let a score
+    /// see what H steps cannot, e.g. the cost of pushing that never reaches MountainCar's goal.
     pub selection_horizon: i64,
     /// PPO of model generation (the model is the agent).
     pub generator: PpoConfig,
