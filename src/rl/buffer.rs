@@ -153,24 +153,26 @@ impl ReplayBuffer {
         (feats, valid)
     }
 
-    /// Writes the whole buffer (slots, episode bookkeeping, counters) to a safetensors file, so a
-    /// resumed run samples from what the uninterrupted one would have.
+    /// Writes the whole buffer (slots, episode bookkeeping, the transition count and the open
+    /// episode's start) to a safetensors file, so a resumed run samples from what the
+    /// uninterrupted one would have.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let counters = Tensor::from_slice(&[self.len, self.total, self.current_start]);
+        let counters = Tensor::from_slice(&[self.total, self.current_start]);
         crate::checkpoint::save(path, &[], &self.entries(&counters))
     }
 
     /// Reads a file of [`ReplayBuffer::save`] into this buffer, which must have the same capacity
     /// and dims (a differing `buffer_size` is named by the shape check).
     pub fn load(&mut self, path: &Path) -> Result<()> {
-        let counters = Tensor::zeros([3], (Kind::Int64, Device::Cpu));
+        let counters = Tensor::zeros([2], (Kind::Int64, Device::Cpu));
         crate::checkpoint::load(path, &[], &self.entries(&counters), &[])?;
         let c = Vec::<i64>::try_from(&counters)?;
-        let (len, total, current_start) = (c[0], c[1], c[2]);
-        if !(0..=self.capacity).contains(&len) || total < len || !(0..=total).contains(&current_start) {
-            bail!("{}: replay-buffer counters len {len}, total {total}, episode start {current_start} do not fit a buffer of {} slots", path.display(), self.capacity);
+        let (total, current_start) = (c[0], c[1]);
+        if !(0..=total).contains(&current_start) {
+            bail!("{}: replay-buffer counters total {total}, episode start {current_start}: not a buffer's", path.display());
         }
-        (self.len, self.total, self.current_start) = (len, total, current_start);
+        // Every push keeps len = min(total, capacity).
+        (self.len, self.total, self.current_start) = (total.min(self.capacity), total, current_start);
         Ok(())
     }
 
