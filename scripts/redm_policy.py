@@ -181,13 +181,28 @@ class Block(nn.Module):
         return x + self.mlp(self.ln2(x))
 
 
-class TransformerEncoder(nn.Module):
+class ContextEncoder(nn.Module):
+    """What both encoders share: redm's `encoder.standardize_inputs`, (feature - input_mean) /
+    input_std before the network (buffers fitted by redm, loaded from the weights)."""
+
+    def __init__(self, feature_dim, cfg):
+        super().__init__()
+        self.standardize = bool(cfg.get("standardize_inputs", False))
+        if self.standardize:
+            self.register_buffer("input_mean", torch.zeros(feature_dim))
+            self.register_buffer("input_std", torch.ones(feature_dim))
+
+    def scale(self, window):
+        return (window - self.input_mean) / self.input_std if self.standardize else window
+
+
+class TransformerEncoder(ContextEncoder):
     """redm's `encoder::TransformerEncoder`: embedded transitions and a learned readout token after
     the K slots, plus positional embeddings; causal attention that never attends to empty slots
     (each slot still sees itself, so empty query slots stay finite); z = tanh(head(readout))."""
 
     def __init__(self, feature_dim, cfg):
-        super().__init__()
+        super().__init__(feature_dim, cfg)
         d = cfg["d_model"]
         self.embed = nn.Linear(feature_dim, d)
         self.pos_emb = nn.Parameter(torch.randn(cfg["context_len"] + 1, d) * 0.02)
@@ -198,7 +213,7 @@ class TransformerEncoder(nn.Module):
 
     def forward(self, window, valid):
         n, k, _ = window.shape
-        tokens = torch.cat([self.embed(window), self.readout.expand(n, 1, -1)], 1) + self.pos_emb
+        tokens = torch.cat([self.embed(self.scale(window)), self.readout.expand(n, 1, -1)], 1) + self.pos_emb
         key_valid = torch.cat([valid, valid.new_ones(n, 1)], 1)
         causal = torch.ones(k + 1, k + 1, dtype=torch.bool, device=window.device).tril()
         eye = torch.eye(k + 1, dtype=torch.bool, device=window.device)
@@ -209,16 +224,17 @@ class TransformerEncoder(nn.Module):
         return torch.tanh(self.head(self.ln_f(h[:, -1])))
 
 
-class GruEncoder(nn.Module):
+class GruEncoder(ContextEncoder):
     """redm's `encoder::GruEncoder`: a GRU over the window that keeps its hidden state through
     empty slots, z = tanh(head(h_K))."""
 
     def __init__(self, feature_dim, cfg):
-        super().__init__()
+        super().__init__(feature_dim, cfg)
         self.gru = nn.GRU(feature_dim, cfg["gru_hidden"], batch_first=True)
         self.head = nn.Linear(cfg["gru_hidden"], cfg["z_dim"])
 
     def forward(self, window, valid):
+        window = self.scale(window)
         h = window.new_zeros(1, window.shape[0], self.gru.hidden_size)
         for i in range(window.shape[1]):
             _, step = self.gru(window[:, i : i + 1], h)

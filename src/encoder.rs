@@ -32,11 +32,15 @@ pub struct EncoderConfig {
     pub layers: i64,
     /// GRU hidden size (MAPLE: 128).
     pub gru_hidden: i64,
+    /// Standardise each feature of (s, a, s' - s) by a mean and std fitted once on the first
+    /// rehearsal (or offline) data and saved with the policy. Without it the features enter in
+    /// the task's units, where MountainCar's Δv (~1e-3) is invisible next to x (~1).
+    pub standardize_inputs: bool,
 }
 
 impl Default for EncoderConfig {
     fn default() -> Self {
-        EncoderConfig { kind: EncoderKind::Transformer, context_len: 10, z_dim: 16, d_model: 32, heads: 2, layers: 1, gru_hidden: 128 }
+        EncoderConfig { kind: EncoderKind::Transformer, context_len: 10, z_dim: 16, d_model: 32, heads: 2, layers: 1, gru_hidden: 128, standardize_inputs: false }
     }
 }
 
@@ -211,26 +215,52 @@ impl GruEncoder {
     }
 }
 
-/// The configured context encoder.
+/// The configured encoder network.
 #[derive(Debug)]
-pub enum ContextEncoder {
+pub enum EncoderNet {
     Transformer(TransformerEncoder),
     Gru(GruEncoder),
 }
 
+/// The configured context encoder, with the optional feature standardisation in front of it.
+#[derive(Debug)]
+pub struct ContextEncoder {
+    pub net: EncoderNet,
+    /// (mean, std) of the transition features (`input_mean`, `input_std`, not trained).
+    scaler: Option<(Tensor, Tensor)>,
+}
+
 impl ContextEncoder {
     pub fn new(p: nn::Path, feature_dim: i64, cfg: &EncoderConfig) -> ContextEncoder {
-        match cfg.kind {
-            EncoderKind::Transformer => ContextEncoder::Transformer(TransformerEncoder::new(p, feature_dim, cfg)),
-            EncoderKind::Gru => ContextEncoder::Gru(GruEncoder::new(p, feature_dim, cfg)),
+        let scaler = cfg.standardize_inputs.then(|| (p.zeros_no_train("input_mean", &[feature_dim]), p.ones_no_train("input_std", &[feature_dim])));
+        let net = match cfg.kind {
+            EncoderKind::Transformer => EncoderNet::Transformer(TransformerEncoder::new(p, feature_dim, cfg)),
+            EncoderKind::Gru => EncoderNet::Gru(GruEncoder::new(p, feature_dim, cfg)),
+        };
+        ContextEncoder { net, scaler }
+    }
+
+    /// Fits the standardisation to transition features `[N, f]` (std floored at 1e-6 → 1, so a
+    /// constant feature passes unscaled); a no-op without `standardize_inputs`.
+    pub fn fit_scaler(&self, features: &Tensor) {
+        if let Some((mean, std)) = &self.scaler {
+            tch::no_grad(|| {
+                let s = features.std_dim(0, false, false);
+                let _ = mean.shallow_clone().copy_(&features.mean_dim(0, false, Kind::Float));
+                let _ = std.shallow_clone().copy_(&s.where_self(&s.ge(1e-6), &s.ones_like()));
+            });
         }
     }
 
     /// z for each window: `[N, K, f]`, `[N, K]` → `[N, z_dim]`.
     pub fn forward(&self, window: &Tensor, valid: &Tensor) -> Tensor {
-        match self {
-            ContextEncoder::Transformer(t) => t.forward(window, valid),
-            ContextEncoder::Gru(g) => g.forward(window, valid),
+        let window = match &self.scaler {
+            Some((mean, std)) => (window - mean) / std,
+            None => window.shallow_clone(),
+        };
+        match &self.net {
+            EncoderNet::Transformer(t) => t.forward(&window, valid),
+            EncoderNet::Gru(g) => g.forward(&window, valid),
         }
     }
 }
@@ -315,6 +345,33 @@ mod tests {
             assert!(bool::try_from(z.isfinite().all()).unwrap());
             // The empty window (t = 0) gives a finite z of the configured size.
             assert_eq!(z.size(), [3, 16]);
+        }
+    }
+
+    /// With `standardize_inputs` a refit scaler makes z independent of each feature's units
+    /// (only the scaler's variables are added); without it nothing is added and units matter.
+    #[test]
+    fn standardised_inputs_do_not_depend_on_the_features_units() {
+        let units = Tensor::from_slice(&[1.0f32, 1e-3, 50.0, 2e-4, 1.0]);
+        let offset = Tensor::from_slice(&[0.0f32, 3.0, -1.0, 0.0, 0.5]);
+        for standardize in [true, false] {
+            for kind in [EncoderKind::Transformer, EncoderKind::Gru] {
+                tch::manual_seed(5);
+                let vs = nn::VarStore::new(Device::Cpu);
+                let cfg = EncoderConfig { kind, context_len: 4, gru_hidden: 16, d_model: 16, heads: 2, standardize_inputs: standardize, ..Default::default() };
+                let enc = ContextEncoder::new(vs.root() / "encoder", 5, &cfg);
+                let vars = vs.variables();
+                assert_eq!(vars.contains_key("encoder.input_mean") && vars.contains_key("encoder.input_std"), standardize);
+                let data = Tensor::randn([200, 5], (Kind::Float, Device::Cpu)) * 2.0 + 1.0;
+                let w = Tensor::randn([3, 4, 5], (Kind::Float, Device::Cpu));
+                let v = Tensor::ones([3, 4], (Kind::Bool, Device::Cpu));
+                enc.fit_scaler(&data);
+                let z = enc.forward(&w, &v);
+                enc.fit_scaler(&(&data * &units + &offset));
+                let z_units = enc.forward(&(&w * &units + &offset), &v);
+                let same = bool::try_from(z.allclose(&z_units, 1e-4, 1e-4, false)).unwrap();
+                assert_eq!(same, standardize, "{kind:?}, standardize {standardize}");
+            }
         }
     }
 }

@@ -374,6 +374,8 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     let mut sac = rehearsal::new_policy(config, device)?;
     if resume {
         rehearsal::resume_policy(&mut sac, &ck.join("policy.safetensors"))?;
+    } else {
+        sac.fit_context_scaler(&t.obs, &t.actions, &t.next_obs);
     }
     let clip = (maple && cfg.value_clip).then(|| reward_clip(&t.rewards, cfg));
     sac.target_clip = clip.map(|(lo, hi)| (lo / (1.0 - config.sac.gamma), hi / (1.0 - config.sac.gamma)));

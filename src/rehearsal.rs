@@ -866,6 +866,11 @@ pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut
     for _ in 0..cfg.e_policy {
         let starts = starts_for(task, cfg, candidates.members, cfg.policy_rollouts, device);
         stats.return_per_model = add_model_rollouts(task, sac, buffer, candidates, MemberDraw::PerTrajectory, &starts, cfg.horizon, None).task;
+        if sac.updates == 0 {
+            // Once, on the first rehearsal data (kept from then on, and across a resume).
+            let (obs, act, _, next_obs, _) = buffer.contents();
+            sac.fit_context_scaler(&obs, &act, &next_obs);
+        }
         for _ in 0..cfg.sac_updates_per_epoch {
             let st = sac.update(buffer);
             stats.critic_loss = st.critic_loss;

@@ -18,7 +18,8 @@ const K: i64 = 4;
 /// biases and small positional embeddings would hide mistakes in how they are used).
 fn policy(task: Task, kind: EncoderKind) -> Sac {
     let cfg = SacConfig { hidden: vec![32, 24], ..Default::default() };
-    let enc = EncoderConfig { kind, context_len: K, z_dim: 6, d_model: 16, heads: 2, layers: 2, gru_hidden: 12 };
+    // Hopper's policy also standardises its context features (a scaler moved off 0 / 1 below).
+    let enc = EncoderConfig { kind, context_len: K, z_dim: 6, d_model: 16, heads: 2, layers: 2, gru_hidden: 12, standardize_inputs: task == Task::Hopper };
     let sac = Sac::new(task.obs_dim() as i64, task.act_dim() as i64, task.action_bound(), &cfg, Some(&enc), Device::Cpu).unwrap();
     tch::no_grad(|| {
         for (_, t) in sac.actor_vs.variables().into_iter().chain(sac.critic_vs.variables()) {
@@ -70,7 +71,9 @@ fn rust_torchscript_and_nn_module_agree_for_both_encoders() {
                 EncoderKind::Transformer => &["encoder.pos_emb", "encoder.readout", "encoder.blocks.1.attn.qkv.weight", "encoder.blocks.0.ln2.bias", "encoder.blocks.1.mlp.fc2.weight", "encoder.ln_f.weight"],
                 EncoderKind::Gru => &["encoder.gru.weight_ih_l0", "encoder.gru.bias_hh_l0"],
             };
-            for n in wanted.iter().chain(&["encoder.head.weight", "actor.trunk.layers.0.weight", "actor.mean.bias", "actor.log_std.weight"]) {
+            let scaler: &[&str] = if task == Task::Hopper { &["encoder.input_mean", "encoder.input_std"] } else { &[] };
+            assert_eq!(names.contains_key("encoder.input_mean"), task == Task::Hopper);
+            for n in wanted.iter().chain(scaler).chain(&["encoder.head.weight", "actor.trunk.layers.0.weight", "actor.mean.bias", "actor.log_std.weight"]) {
                 assert!(names.contains_key(*n), "{kind:?}: {n} missing from {:?}", names.keys());
             }
             let spec: Value = serde_json::from_str(&std::fs::read_to_string(export.join("policy.json")).unwrap()).unwrap();

@@ -9,7 +9,7 @@
 //! target critic has a Polyak-averaged copy of the encoder.
 
 use crate::checkpoint;
-use crate::encoder::{ContextEncoder, EncoderConfig};
+use crate::encoder::{transition_features, ContextEncoder, EncoderConfig};
 use crate::eval::{evaluate, ContextActor, EvalResult};
 use crate::gym::{Env, GymEnv, Step};
 use crate::nn::{TanhGaussianActor, TwinQ};
@@ -153,6 +153,15 @@ impl Sac {
         match z {
             Some(z) => Tensor::cat(&[obs, z], -1),
             None => obs.shallow_clone(),
+        }
+    }
+
+    /// Fits the context encoder's feature standardisation (`encoder.standardize_inputs`) to the
+    /// transitions (s, a, s'), the same for the target encoder; a no-op without it.
+    pub fn fit_context_scaler(&self, obs: &Tensor, act: &Tensor, next_obs: &Tensor) {
+        let features = transition_features(obs, act, next_obs);
+        for e in self.encoder.iter().chain(&self.target_encoder) {
+            e.fit_scaler(&features);
         }
     }
 
@@ -420,11 +429,14 @@ mod tests {
     }
 
     /// A hidden sign c per episode that only the history reveals (each transition has s' - s =
-    /// 0.1 c) and reward c·a with γ = 0: without context every action has expected reward 0; a
+    /// shift·c) and reward c·a with γ = 0: without context every action has expected reward 0; a
     /// context policy must read c from the window and act with its sign from the second step on.
+    /// At shift 0.1 it does so in the task's units; at 1e-3 (MountainCar's Δv next to s ~ 1) only
+    /// with `standardize_inputs`, and without it the policy stays blind.
     #[test]
     fn context_sac_identifies_a_hidden_parameter_from_history() {
-        for kind in [EncoderKind::Transformer, EncoderKind::Gru] {
+        use EncoderKind::{Gru, Transformer};
+        for (kind, shift, standardize, identifies) in [(Transformer, 0.1, false, true), (Gru, 0.1, false, true), (Transformer, 1e-3, true, true), (Gru, 1e-3, true, true), (Transformer, 1e-3, false, false)] {
             tch::manual_seed(4);
             let opts = (Kind::Float, Device::Cpu);
             let (episodes, t) = (300i64, 6i64);
@@ -435,11 +447,13 @@ mod tests {
                 signs.push(c);
                 let o = Tensor::randn([t, 1], opts);
                 let a = Tensor::rand([t, 1], opts) * 2.0 - 1.0;
-                b.push(&o, &a, &(a.squeeze_dim(1) * c), &(&o + 0.1 * c), &Tensor::zeros([t], opts), true);
+                b.push(&o, &a, &(a.squeeze_dim(1) * c), &(&o + shift * c), &Tensor::zeros([t], opts), true);
             }
             let cfg = SacConfig { hidden: vec![32, 32], batch_size: 64, gamma: 0.0, q_lr: 3e-3, policy_lr: 3e-3, ..Default::default() };
-            let enc = EncoderConfig { kind, context_len: 4, d_model: 32, heads: 2, gru_hidden: 32, z_dim: 8, ..Default::default() };
+            let enc = EncoderConfig { kind, context_len: 4, d_model: 32, heads: 2, gru_hidden: 32, z_dim: 8, standardize_inputs: standardize, ..Default::default() };
             let mut sac = Sac::new(1, 1, 1.0, &cfg, Some(&enc), Device::Cpu).unwrap();
+            let (obs, act, _, next_obs, _) = b.contents();
+            sac.fit_context_scaler(&obs, &act, &next_obs);
             for _ in 0..600 {
                 sac.update(&b);
             }
@@ -449,7 +463,9 @@ mod tests {
             let c = batch.context.as_ref().unwrap();
             let act: Vec<f32> = Vec::try_from(sac.act(&batch.obs, Some((&c.window, &c.valid)), true).view([-1])).unwrap();
             let reward: f64 = idx.iter().zip(&act).map(|(&i, &a)| signs[(i / t) as usize] * a as f64).sum::<f64>() / idx.len() as f64;
-            assert!(reward > 0.6, "{kind:?}: mean reward {reward} of the context policy (0 without context)");
+            let what = format!("{kind:?}, shift {shift}, standardize {standardize}: mean reward {reward} of the context policy (0 without context)");
+            assert_eq!(reward > 0.6, identifies, "{what}");
+            assert!(identifies || reward < 0.3, "{what}");
         }
     }
 
