@@ -225,7 +225,7 @@ pub enum EncoderNet {
 /// The configured context encoder, with the optional feature standardisation in front of it.
 #[derive(Debug)]
 pub struct ContextEncoder {
-    pub net: EncoderNet,
+    net: EncoderNet,
     /// (mean, std) of the transition features (`input_mean`, `input_std`, not trained).
     scaler: Option<(Tensor, Tensor)>,
 }
