@@ -414,9 +414,7 @@ impl GaussianEnsemble {
 
     /// Sets the input scaler from data (std floored at 1e-12 → 1, as OfflineRL-Kit).
     fn fit_scaler(&mut self, inputs: &Tensor) {
-        let mu = inputs.mean_dim(0, false, Kind::Float);
-        let std = inputs.std_dim(0, false, false);
-        let std = std.where_self(&std.ge(1e-12), &std.ones_like());
+        let (mu, std) = crate::nn::mean_std(inputs, 1e-12);
         self.set_scaler(&mu, &std);
     }
 

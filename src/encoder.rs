@@ -244,10 +244,10 @@ impl ContextEncoder {
     /// constant feature passes unscaled); a no-op without `standardize_inputs`.
     pub fn fit_scaler(&self, features: &Tensor) {
         if let Some((mean, std)) = &self.scaler {
+            let (m, s) = crate::nn::mean_std(features, 1e-6);
             tch::no_grad(|| {
-                let s = features.std_dim(0, false, false);
-                let _ = mean.shallow_clone().copy_(&features.mean_dim(0, false, Kind::Float));
-                let _ = std.shallow_clone().copy_(&s.where_self(&s.ge(1e-6), &s.ones_like()));
+                let _ = mean.shallow_clone().copy_(&m);
+                let _ = std.shallow_clone().copy_(&s);
             });
         }
     }

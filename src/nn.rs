@@ -167,6 +167,14 @@ impl TanhGaussianActor {
     }
 }
 
+/// Per-column mean and std of `inputs` `[N, f]` (population std), a std below `floor` replaced
+/// by 1 so that a constant column passes unscaled: the input standardisation of the dynamics
+/// models and of the context encoder.
+pub fn mean_std(inputs: &Tensor, floor: f64) -> (Tensor, Tensor) {
+    let std = inputs.std_dim(0, false, false);
+    (inputs.mean_dim(0, false, Kind::Float), std.where_self(&std.ge(floor), &std.ones_like()))
+}
+
 /// Elementwise log N(x; mean, exp(log_std)^2).
 pub fn gaussian_log_prob(x: &Tensor, mean: &Tensor, log_std: &Tensor) -> Tensor {
     let z = (x - mean) / log_std.exp();

@@ -374,8 +374,6 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     let mut sac = rehearsal::new_policy(config, device)?;
     if resume {
         rehearsal::resume_policy(&mut sac, &ck.join("policy.safetensors"))?;
-    } else {
-        sac.fit_context_scaler(&t.obs, &t.actions, &t.next_obs);
     }
     let clip = (maple && cfg.value_clip).then(|| reward_clip(&t.rewards, cfg));
     sac.target_clip = clip.map(|(lo, hi)| (lo / (1.0 - config.sac.gamma), hi / (1.0 - config.sac.gamma)));
@@ -395,6 +393,10 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     };
     let planner_fn = |s: &Tensor| planner.as_ref().map_or_else(|| s.zeros_like(), |p: &Td3Bc| p.act_noisy(s, cfg.planner_noise));
     let real = offline_buffer(&data, &t, device);
+    if !resume {
+        // On the dataset (a resumed policy keeps its own).
+        sac.fit_context_scaler(&real);
+    }
     let mut model_buf = ReplayBuffer::new(cfg.model_buffer, o, a, device);
     // MOPO mixes its elites at every step (OfflineRL-Kit); MAPLE's and ReDM-o's context policy
     // rolls each trajectory out in one candidate, the model it has to identify.

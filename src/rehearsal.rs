@@ -868,8 +868,7 @@ pub fn optimize_policy(task: Task, cfg: &RedmConfig, sac: &mut Sac, buffer: &mut
         stats.return_per_model = add_model_rollouts(task, sac, buffer, candidates, MemberDraw::PerTrajectory, &starts, cfg.horizon, None).task;
         if sac.updates == 0 {
             // Once, on the first rehearsal data (kept from then on, and across a resume).
-            let (obs, act, _, next_obs, _) = buffer.contents();
-            sac.fit_context_scaler(&obs, &act, &next_obs);
+            sac.fit_context_scaler(buffer);
         }
         for _ in 0..cfg.sac_updates_per_epoch {
             let st = sac.update(buffer);

@@ -157,9 +157,10 @@ impl Sac {
     }
 
     /// Fits the context encoder's feature standardisation (`encoder.standardize_inputs`) to the
-    /// transitions (s, a, s'), the same for the target encoder; a no-op without it.
-    pub fn fit_context_scaler(&self, obs: &Tensor, act: &Tensor, next_obs: &Tensor) {
-        let features = transition_features(obs, act, next_obs);
+    /// transitions stored in `buffer`, the same for the target encoder; a no-op without it.
+    pub fn fit_context_scaler(&self, buffer: &ReplayBuffer) {
+        let (obs, act, _, next_obs, _) = buffer.contents();
+        let features = transition_features(&obs, &act, &next_obs);
         for e in self.encoder.iter().chain(&self.target_encoder) {
             e.fit_scaler(&features);
         }
@@ -452,8 +453,7 @@ mod tests {
             let cfg = SacConfig { hidden: vec![32, 32], batch_size: 64, gamma: 0.0, q_lr: 3e-3, policy_lr: 3e-3, ..Default::default() };
             let enc = EncoderConfig { kind, context_len: 4, d_model: 32, heads: 2, gru_hidden: 32, z_dim: 8, standardize_inputs: standardize, ..Default::default() };
             let mut sac = Sac::new(1, 1, 1.0, &cfg, Some(&enc), Device::Cpu).unwrap();
-            let (obs, act, _, next_obs, _) = b.contents();
-            sac.fit_context_scaler(&obs, &act, &next_obs);
+            sac.fit_context_scaler(&b);
             for _ in 0..600 {
                 sac.update(&b);
             }
