@@ -186,6 +186,7 @@ impl Config {
             bail!("key `eval.episodes`: expected at least 1 episode, got 0");
         }
         self.redm.validate(self.run.task)?;
+        self.ppo.validate("ppo")?;
         let o = &self.offline;
         if !(0.0..=1.0).contains(&o.real_ratio) {
             bail!("key `offline.real_ratio`: expected a fraction in [0, 1], got {}", o.real_ratio);

@@ -419,7 +419,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         if cfg.algo == OfflineAlgo::RedmO && (epoch - 1) % cfg.generation_interval.max(1) == 0 {
             let guide = OfflineGuide { data: &t, planner: &planner_fn, alpha_star: cfg.alpha_star, pretrain: crate::dynamics::DynamicsConfig { members: 1, elites: 1, max_epochs: cfg.pretrain_epochs, predict_reward: false, ..dcfg.clone() }, nll_batch: config.dynamics.batch_size, seed: config.run.seed + epoch as u64 };
             let (model, gen) = rehearsal::generate_candidate(task, &redm_cfg, &sac, Some(&guide), device)?;
-            metrics.log("generation", &record! {"epoch" => epoch, "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean, "nll" => gen.ppo.aux_loss, "value_loss" => gen.ppo.value_loss, "explained_var" => gen.ppo.explained_variance, "reward_clip_fraction" => gen.reward_clip_fraction, "pretrain_epochs" => gen.pretrain_epochs, "seconds" => gen.seconds})?;
+            metrics.log("generation", &record! {"epoch" => epoch, "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean, "nll" => gen.ppo.aux_loss, "value_loss" => gen.ppo.value_loss, "explained_var" => gen.ppo.explained_variance, "approx_kl" => gen.ppo.approx_kl, "lr" => gen.ppo.lr, "reward_clip_fraction" => gen.reward_clip_fraction, "pretrain_epochs" => gen.pretrain_epochs, "seconds" => gen.seconds})?;
             candidates.push(model);
             set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
             gen_seconds = gen.seconds;

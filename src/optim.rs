@@ -171,6 +171,10 @@ impl Adam {
         self.cfg.lr = lr;
     }
 
+    pub fn current_lr(&self) -> f64 {
+        self.cfg.lr
+    }
+
     /// Computes and keeps the gradient of `loss`.
     pub fn backward(&mut self, loss: &Tensor) {
         self.params.gradient(loss, &self.grad);

@@ -258,6 +258,7 @@ impl RedmConfig {
         if self.e_total == 0 {
             bail!("key `redm.e_total`: expected at least 1 iteration");
         }
+        self.generator.validate("redm.generator")?;
         // An online-only PPO key: refused rather than silently ignored.
         let steps = PpoConfig::default().rollout_steps;
         if self.generator.rollout_steps != steps {
@@ -1093,7 +1094,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
             "iteration" => k + 1, "models" => models.len(),
             "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean,
             "policy_reward_in_new_model" => gen.policy_reward_in_model, "gen_policy_loss" => gen.ppo.policy_loss, "gen_value_loss" => gen.ppo.value_loss, "gen_explained_var" => gen.ppo.explained_variance,
-            "gen_approx_kl" => gen.ppo.approx_kl, "gen_reward_clip_fraction" => gen.reward_clip_fraction, "gen_seconds" => gen.seconds,
+            "gen_approx_kl" => gen.ppo.approx_kl, "gen_lr" => gen.ppo.lr, "gen_reward_clip_fraction" => gen.reward_clip_fraction, "gen_seconds" => gen.seconds,
             "model_return_mean" => mean(&pol.return_per_model), "model_return_min" => pol.return_per_model.iter().copied().fold(f64::INFINITY, f64::min),
             "model_return_max" => pol.return_per_model.iter().copied().fold(f64::NEG_INFINITY, f64::max),
             "critic_loss" => pol.critic_loss, "actor_loss" => pol.actor_loss, "alpha" => pol.alpha, "policy_seconds" => pol.seconds,

@@ -10,7 +10,9 @@
 # (redm.final_policy = "best-in-candidates"), ph20 (redm.planner_horizon = 20, the rollout horizon H),
 # ph20l (ph20 with lambda 0.05: lambda x 20-step r^e on the scale lambda 0.2 x 5-step r^e had), std
 # (encoder.standardize_inputs = true: the context features standardised), kl (redm.generator.lr = 1e-4
-# and redm.generator.target_kl = 0.02: generation's PPO within its trust region, session 33).
+# and redm.generator.target_kl = 0.02: generation's PPO within its trust region, session 33), adaptive
+# (redm.generator.lr = 1e-3 as the start of redm.generator.desired_kl = 0.01's adaptive rate,
+# target_kl as configured; session 34).
 # Every evaluation is 10 episodes. JOBS lists "variant seed" pairs (default norm and rc5 x 0-4).
 # Two workers share a job queue; every finished job appends its rows to runs_pending.csv and its
 # iteration.csv to iterations/, so a cut-off keeps what finished.
@@ -48,7 +50,8 @@ job() {
     ph20l) extra=(--set redm.planner_horizon=20 --set redm.lambda=0.05);;
     std) extra=(--set encoder.standardize_inputs=true);;
     kl) extra=(--set redm.generator.lr=1e-4 --set redm.generator.target_kl=0.02);;
-    *) echo "variant must be norm, rc5, best, ph20, ph20l, std or kl, not $v" >&2; return 1;;
+    adaptive) extra=(--set redm.generator.lr=1e-3 --set redm.generator.desired_kl=0.01);;
+    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl or adaptive, not $v" >&2; return 1;;
   esac
   local t0=$SECONDS eval_seed=$((eval_base + s))
   "$redm" train --task "$task" --seed "$s" --threads 1 --config "$root/configs/$config" \

@@ -14,7 +14,7 @@ use crate::optim::{Adam, AdamConfig};
 use crate::record;
 use crate::rl::{log_eval, OnlineReport, OnlineSpec};
 use crate::run::RunDir;
-use anyhow::Result;
+use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 use tch::nn::{self, Module};
@@ -41,6 +41,11 @@ pub struct PpoConfig {
     /// Stop the epochs of an update once the approximate KL exceeds this (None: never).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_kl: Option<f64>,
+    /// Keep each minibatch's approximate KL near this by adapting the learning rate (the
+    /// "adaptive" schedule of rl_games and rsl_rl, [`adapt_lr`]); the rate starts at `lr` and
+    /// carries over from update to update. None: `lr` as given (or annealed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub desired_kl: Option<f64>,
     /// Online training only: environment steps per rollout, and observation normalisation
     /// (CleanRL's NormalizeObservation, clipped at ±10).
     pub rollout_steps: i64,
@@ -48,6 +53,21 @@ pub struct PpoConfig {
     /// Reward scaling by the running std of the discounted return ([`ReturnNormalizer`]), online
     /// and in candidate-model generation.
     pub normalize_reward: bool,
+}
+
+impl PpoConfig {
+    /// Checks the keys of the section `section` (`ppo`, `redm.generator`).
+    pub fn validate(&self, section: &str) -> Result<()> {
+        for (key, v) in [("target_kl", self.target_kl), ("desired_kl", self.desired_kl)] {
+            if let Some(v) = v.filter(|v| !(v.is_finite() && *v > 0.0)) {
+                bail!("key `{section}.{key}`: expected a positive finite KL (omit the key for none), got {v}");
+            }
+        }
+        if self.desired_kl.is_some() && self.anneal_lr {
+            bail!("key `{section}.desired_kl`: the adaptive learning rate and `{section}.anneal_lr` = true both set the rate; set anneal_lr = false");
+        }
+        Ok(())
+    }
 }
 
 impl Default for PpoConfig {
@@ -67,6 +87,7 @@ impl Default for PpoConfig {
             update_epochs: 10,
             minibatches: 32,
             target_kl: None,
+            desired_kl: None,
             rollout_steps: 2048,
             normalize_obs: true,
             normalize_reward: true,
@@ -155,6 +176,8 @@ pub struct PpoStats {
     pub entropy: f64,
     pub approx_kl: f64,
     pub clip_frac: f64,
+    /// The learning rate after the update (moves only under `desired_kl`).
+    pub lr: f64,
     /// 1 - Var(returns - values) / Var(returns) of the batch's value estimates (CleanRL's
     /// `explained_variance`): near 1 when the critic tracks the returns, ≤ 0 when it does not.
     pub explained_variance: f64,
@@ -166,6 +189,25 @@ fn explained_variance(y: &Tensor, pred: &Tensor) -> f64 {
     let var = f64::try_from(y.var(false)).unwrap_or(f64::NAN);
     let resid = f64::try_from((y - pred).var(false)).unwrap_or(f64::NAN);
     if var > 0.0 { 1.0 - resid / var } else { f64::NAN }
+}
+
+/// Bounds and factor of rl_games' `AdaptiveScheduler` (`rl_games/common/schedulers.py`; rsl_rl's
+/// floor is 1e-5, which ReDM's candidates under `model_gain` [10, 100] reach at desired KL 0.01).
+const ADAPTIVE_LR_MIN: f64 = 1e-6;
+const ADAPTIVE_LR_MAX: f64 = 1e-2;
+const ADAPTIVE_LR_FACTOR: f64 = 1.5;
+
+/// The adaptive learning rate of rl_games and rsl_rl (the adaptive KL penalty of Schulman et al.
+/// 2017, Section 4, applied to the step size instead): ÷1.5 when the approximate KL exceeds
+/// 2 × `desired`, ×1.5 when it is below `desired` / 2, within [1e-6, 1e-2].
+pub fn adapt_lr(lr: f64, kl: f64, desired: f64) -> f64 {
+    if kl > 2.0 * desired {
+        (lr / ADAPTIVE_LR_FACTOR).max(ADAPTIVE_LR_MIN)
+    } else if kl < 0.5 * desired {
+        (lr * ADAPTIVE_LR_FACTOR).min(ADAPTIVE_LR_MAX)
+    } else {
+        lr
+    }
 }
 
 /// A regularised PPO objective: `pg_weight` x (clipped surrogate - entropy bonus) + value loss +
@@ -205,6 +247,12 @@ pub fn update_regularised(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -
                 let cf = (&ratio - 1.0).abs().gt(cfg.clip_coef).to_kind(Kind::Float).mean(Kind::Float);
                 (f64::try_from(kl).unwrap_or(f64::NAN), f64::try_from(cf).unwrap_or(f64::NAN))
             });
+            // The first minibatch of an update meets the parameters that collected the batch (KL
+            // 0 up to rounding), which says nothing about the step size; rl_games and rsl_rl would
+            // raise the rate there every update.
+            if let Some(desired) = cfg.desired_kl.filter(|_| epoch > 0 || start > 0) {
+                opt.set_lr(adapt_lr(opt.current_lr(), approx_kl, desired));
+            }
             if cfg.norm_adv && adv.size()[0] > 1 {
                 adv = (&adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8);
             }
@@ -244,6 +292,7 @@ pub fn update_regularised(policy: &dyn GaussianPolicy, value: &dyn Fn(&Tensor) -
     }
     stats.approx_kl = kl_sum / count;
     stats.clip_frac = clip_sum / count;
+    stats.lr = opt.current_lr();
     stats
 }
 
@@ -578,5 +627,67 @@ mod tests {
         let (m, _) = policy.dist(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)));
         let m = f64::try_from(m).unwrap();
         assert!((m - 0.7).abs() < 0.15, "mean {m}");
+    }
+
+    #[test]
+    fn adapt_lr_follows_the_rl_games_rule() {
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-15;
+        assert!(close(adapt_lr(1e-3, 0.05, 0.01), 1e-3 / 1.5));
+        assert!(close(adapt_lr(1e-3, 0.001, 0.01), 1.5e-3));
+        assert!(close(adapt_lr(1e-3, 0.01, 0.01), 1e-3));
+        assert!(close(adapt_lr(1e-3, 0.02, 0.01), 1e-3), "2x desired is still inside");
+        assert!(close(adapt_lr(1.2e-6, 1.0, 0.01), 1e-6));
+        assert!(close(adapt_lr(8e-3, 0.0, 0.01), 1e-2));
+    }
+
+    #[test]
+    fn desired_kl_is_refused_with_annealing_and_when_not_positive() {
+        let err = PpoConfig { desired_kl: Some(0.01), ..Default::default() }.validate("ppo").unwrap_err().to_string();
+        assert!(err.contains("`ppo.desired_kl`") && err.contains("anneal_lr"), "{err}");
+        let err = PpoConfig { desired_kl: Some(0.0), anneal_lr: false, ..Default::default() }.validate("redm.generator").unwrap_err().to_string();
+        assert!(err.contains("`redm.generator.desired_kl`") && err.contains("got 0"), "{err}");
+        assert!(PpoConfig { target_kl: Some(f64::NAN), ..Default::default() }.validate("ppo").is_err());
+        assert!(PpoConfig { desired_kl: Some(0.01), anneal_lr: false, ..Default::default() }.validate("ppo").is_ok());
+    }
+
+    /// Bandit updates of [`ppo_update_improves_a_one_step_bandit`] at a step size `lr`; returns each
+    /// update's mean approx KL and the rate after it.
+    fn bandit_updates(lr: f64, desired_kl: Option<f64>, updates: usize) -> Vec<(f64, f64)> {
+        tch::manual_seed(1);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let policy = GaussianMlpPolicy::new(vs.root(), 2, 1, &[16]);
+        let critic = value_net(vs.root() / "critic", 2, &[16]);
+        let mut opt = Adam::for_stores(&[&vs], AdamConfig::lr(lr)).unwrap();
+        let cfg = PpoConfig { minibatches: 4, update_epochs: 5, anneal_lr: false, desired_kl, ..Default::default() };
+        (0..updates)
+            .map(|_| {
+                let obs = Tensor::randn([256, 2], (Kind::Float, Device::Cpu));
+                let (act, lp) = tch::no_grad(|| {
+                    let (m, s) = policy.dist(&obs);
+                    let a = &m + s.exp() * m.randn_like();
+                    (a.shallow_clone(), log_prob(&a, &m, &s))
+                });
+                let r = -(act.squeeze_dim(1) - 0.7).square();
+                let v = tch::no_grad(|| critic.forward(&obs).view([-1]));
+                let batch = PpoBatch { obs, actions: act, log_probs: lp, advantages: &r - &v, returns: r, values: v };
+                let st = update(&policy, &|x: &Tensor| critic.forward(x), &mut opt, &batch, &cfg);
+                (st.approx_kl, st.lr)
+            })
+            .collect()
+    }
+
+    /// A step size 30x too large leaves the trust region at a fixed rate; the adaptive rate cuts it
+    /// until the KL is near the desired one, and raises one that is far too small.
+    #[test]
+    fn desired_kl_moves_the_rate_toward_the_trust_region() {
+        let fixed = bandit_updates(0.1, None, 6);
+        let adaptive = bandit_updates(0.1, Some(0.01), 6);
+        let (kl_fixed, lr_fixed) = fixed[5];
+        let (kl_adaptive, lr_adaptive) = adaptive[5];
+        assert_eq!(lr_fixed, 0.1);
+        assert!(kl_fixed > 0.05, "fixed rate: KL {kl_fixed}");
+        assert!(lr_adaptive < 0.01 && kl_adaptive < 0.5 * kl_fixed, "adaptive: lr {lr_adaptive}, KL {kl_adaptive} (fixed: {kl_fixed})");
+        let (_, lr_small) = bandit_updates(1e-6, Some(0.01), 2)[1];
+        assert!(lr_small > 1e-4, "a rate of 1e-6 rose only to {lr_small}");
     }
 }
