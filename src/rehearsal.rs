@@ -1328,6 +1328,28 @@ mod tests {
         assert!(bool::try_from(here.narrow(0, 2, 2).allclose(&plain.forward(&s, &(-&a)).0, 1e-5, 1e-5, false)).unwrap());
     }
 
+    /// The PPO batch of a rollout holds the candidate's own log-probabilities: before any update,
+    /// `dist` of the batch's observations gives them back (ratio 1), with the gain, the kinematic
+    /// prior and the small noise bound of configs/inverted_pendulum_kinematic.toml.
+    #[test]
+    fn generation_batch_log_probs_are_the_candidates_own() {
+        let task = Task::InvertedPendulum;
+        let cfg = RedmConfig { model_gain: vec![50.0], model_max_std: 0.1, kinematic_prior: true, ..RedmConfig::default() };
+        let m = new_candidate(task, &cfg, Device::Cpu).unwrap();
+        let (n, h) = (64i64, 8i64);
+        let s0 = Tensor::randn([n, 4], (Kind::Float, Device::Cpu)) * 0.05;
+        let actions: Vec<Tensor> = (0..=h).map(|_| Tensor::rand([n, 1], (Kind::Float, Device::Cpu)) * 6.0 - 3.0).collect();
+        let r = rollout(&m, n, MemberDraw::PerTrajectory, Behaviour::Given(&actions), task, h, &s0, None);
+        let vs = tnn::VarStore::new(Device::Cpu);
+        let value = ppo::value_net(vs.root(), 6, &[8]);
+        let reward = Tensor::zeros([h, n], (Kind::Float, Device::Cpu));
+        let b = model_experience(&r, &reward, 0.0, &value, &cfg.generator);
+        let (mean, log_std) = tch::no_grad(|| m.dist(&b.obs));
+        let lp = ppo::log_prob(&b.actions, &mean, &log_std);
+        let gap = f64::try_from((&lp - &b.log_probs).abs().max()).unwrap();
+        assert!(b.obs.size()[0] > n && gap < 1e-3, "{} rows, max |log-prob gap| {gap}", b.obs.size()[0]);
+    }
+
     /// `k` fresh candidates with mean-output gain `gain`, stacked into one rollout ensemble.
     fn candidate_set(task: Task, gain: f64, k: usize) -> GaussianEnsemble {
         let cfg = RedmConfig { model_gain: vec![gain], ..RedmConfig::default() };
