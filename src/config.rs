@@ -158,12 +158,13 @@ impl Config {
     /// `[redm.generator]` keeps ReDM's generator defaults rather than the plain PPO ones.
     pub fn from_toml(text: &str, source: &str, overrides: &[Override]) -> Result<Config> {
         let given = text.parse::<toml::Table>().map_err(|e| anyhow!("{source}: invalid TOML: {e}"))?;
-        let mut table = toml::Table::try_from(Config::default()).context("serialising the embedded default config")?;
+        let defaults = toml::Table::try_from(Config::default()).context("serialising the embedded default config")?;
+        let mut table = defaults.clone();
         merge(&mut table, given);
         let source = source.to_string();
         let mut set_keys = Vec::new();
         for ov in overrides {
-            let key = apply_override(&mut table, ov)?;
+            let key = apply_override(&mut table, &defaults, ov)?;
             set_keys.push((key, ov.origin.clone()));
         }
         let config: Config = serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
@@ -264,7 +265,7 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 }
 
 /// Applies one `a.b.c=value` override to `table`; returns the dotted key.
-fn apply_override(table: &mut toml::Table, ov: &Override) -> Result<String> {
+fn apply_override(table: &mut toml::Table, defaults: &toml::Table, ov: &Override) -> Result<String> {
     let origin = &ov.origin;
     let (key, raw) = ov
         .assignment
@@ -275,13 +276,30 @@ fn apply_override(table: &mut toml::Table, ov: &Override) -> Result<String> {
     if parts.iter().any(|p| p.is_empty()) || parts.len() < 2 {
         bail!("{origin}: expected `section.key=value`, got key `{key}`");
     }
+    let mut cur = table;
+    // `key=` (nothing after `=`) removes an optional key such as `ppo.target_kl` (none). Keys
+    // with a default value are refused: a section's own defaults (ReDM's generator) would not
+    // come back.
+    if raw.trim().is_empty() {
+        let mut default = Some(defaults);
+        for p in &parts[..parts.len() - 1] {
+            default = default.and_then(|t| t.get(*p)).and_then(toml::Value::as_table);
+        }
+        if default.is_some_and(|t| t.contains_key(parts[parts.len() - 1])) {
+            bail!("{origin}: key `{key}` has a default value; set it to one instead of removing it");
+        }
+        for p in &parts[..parts.len() - 1] {
+            cur = cur.get_mut(*p).and_then(toml::Value::as_table_mut).ok_or_else(|| anyhow!("{origin}: key `{key}` is not set, so there is nothing to remove"))?;
+        }
+        cur.remove(parts[parts.len() - 1]).ok_or_else(|| anyhow!("{origin}: key `{key}` is not set, so there is nothing to remove"))?;
+        return Ok(key.to_string());
+    }
     // A TOML literal if it parses as one (numbers, booleans, quoted strings, arrays), else a string.
     let value = format!("v = {}", raw.trim())
         .parse::<toml::Table>()
         .ok()
         .and_then(|mut t| t.remove("v"))
         .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
-    let mut cur = table;
     for p in &parts[..parts.len() - 1] {
         let entry = cur.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
         cur = entry
@@ -356,6 +374,22 @@ mod tests {
         assert_eq!(c.run.seed, 7);
         assert_eq!(c.run.task, Task::Acrobot);
         assert_eq!(c.run.param, Some(0.3));
+    }
+
+    /// `key=` removes an optional key (the IP kinematic config's adaptive rate), refuses one with
+    /// a default value or one that is not set, and a removed key does not come back.
+    #[test]
+    fn empty_override_removes_an_optional_key() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/inverted_pendulum_kinematic.toml");
+        assert_eq!(Config::load(Some(&file), &[]).unwrap().redm.generator.desired_kl, Some(0.01));
+        let c = Config::load(Some(&file), &[Override::set("redm.generator.desired_kl=")]).unwrap();
+        assert_eq!((c.redm.generator.desired_kl, c.redm.generator.target_kl, c.redm.generator.lr), (None, Some(0.02), 1e-3));
+        let d = tempfile::tempdir().unwrap();
+        assert_eq!(Config::load(Some(&write(d.path(), &c.to_toml().unwrap())), &[]).unwrap(), c);
+        let err = format!("{:#}", Config::load(Some(&file), &[Override::set("redm.generator.lr=")]).unwrap_err());
+        assert!(err.contains("--set redm.generator.lr=") && err.contains("has a default value"), "{err}");
+        let err = format!("{:#}", Config::load(None, &[Override::set("redm.generator.desired_kl=")]).unwrap_err());
+        assert!(err.contains("`redm.generator.desired_kl` is not set"), "{err}");
     }
 
     #[test]

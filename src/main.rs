@@ -25,7 +25,8 @@ struct Common {
     /// TOML config file (see configs/); without it the embedded default is used.
     #[arg(long, global = true, value_name = "FILE")]
     config: Option<PathBuf>,
-    /// Override a config key, e.g. `--set run.seed=3` (repeatable, applied in order after --config).
+    /// Override a config key, e.g. `--set run.seed=3` (repeatable, applied in order after --config);
+    /// `--set ppo.target_kl=` (nothing after `=`) removes an optional key.
     #[arg(long = "set", global = true, value_name = "SECTION.KEY=VALUE")]
     set: Vec<String>,
     /// Seed for tch, the Rust RNGs and the environments (overrides run.seed).

@@ -6,13 +6,18 @@
 # TASK=inverted-pendulum: configs/inverted_pendulum_kinematic.toml with redm.mirror_actions (its own
 #   short schedule, 10 iterations), evaluated at gravities 0.5-1.5, eval seed 20000 + seed (the
 #   episodes of `redm experiment zero-data`).
+# TASK=acrobot: configs/acrobot_random_models.toml with redm.ablation = "none" (generated candidates
+#   under the M^random config's priors, session 33), evaluated at dt 0.15-0.4, eval seed 20000 + seed.
+# TASK=mountain-car SCHEDULE=ip-priors: results/zero_data_probes_s9/mc_gen.toml (the InvertedPendulum
+#   priors, 10 iterations, best-in-candidates), evaluated at coefs 2.0-4.0, eval seed = seed.
 # Variants: norm (the config as shipped, reward scaling on), rc5 (redm.rc_horizon = 5), best
 # (redm.final_policy = "best-in-candidates"), ph20 (redm.planner_horizon = 20, the rollout horizon H),
 # ph20l (ph20 with lambda 0.05: lambda x 20-step r^e on the scale lambda 0.2 x 5-step r^e had), std
 # (encoder.standardize_inputs = true: the context features standardised), kl (redm.generator.lr = 1e-4
-# and redm.generator.target_kl = 0.02: generation's PPO within its trust region, session 33), adaptive
-# (redm.generator.lr = 1e-3 as the start of redm.generator.desired_kl = 0.01's adaptive rate,
-# target_kl as configured; session 34).
+# and redm.generator.target_kl = 0.02 without an adaptive rate: generation's PPO within its trust
+# region, session 33), adaptive (redm.generator.lr = 1e-3 as the start of
+# redm.generator.desired_kl = 0.01's adaptive rate, target_kl as configured; session 34), kl-s34
+# (kl rerun in session 34 on another machine).
 # Every evaluation is 10 episodes. JOBS lists "variant seed" pairs (default norm and rc5 x 0-4).
 # Two workers share a job queue; every finished job appends its rows to runs_pending.csv and its
 # iteration.csv to iterations/, so a cut-off keeps what finished.
@@ -28,14 +33,20 @@ case $task/$schedule in
   # The shipped config's planner horizon became 20 in session 27; the earlier table2 runs (planner 5)
   # keep their own label and files (mc_fixed_starts_table2_{norm,rc5}_*).
   mountain-car/table2) sched=(); setting="mountain-car, Table 2 (configs/mountain_car.toml as shipped, planner_horizon 20), fixed starts";;
+  mountain-car/ip-priors) sched=()
+    setting="mountain-car, the InvertedPendulum priors (results/zero_data_probes_s9/mc_gen.toml: gain, kinematic, mirror; 10 iterations, best-in-candidates), session 33";;
   inverted-pendulum/short) sched=(--set redm.mirror_actions=true)
     setting="inverted-pendulum, kinematic + mirror (configs/inverted_pendulum_kinematic.toml)";;
-  *) echo "TASK/SCHEDULE must be mountain-car/short, mountain-car/table2 or inverted-pendulum/short, not $task/$schedule" >&2; exit 2;;
+  acrobot/short) sched=(--set 'redm.ablation="none"')
+    setting="acrobot, generated candidates + the M^random config's priors (configs/acrobot_random_models.toml, redm.ablation none), 10 iterations, session 33";;
+  *) echo "TASK/SCHEDULE must be mountain-car/short, mountain-car/table2, mountain-car/ip-priors, inverted-pendulum/short or acrobot/short, not $task/$schedule" >&2; exit 2;;
 esac
 case $task in
-  mountain-car) config=mountain_car.toml; params=(2.0 2.5 3.0 3.5 4.0); eval_base=0; tag=mc_fixed_starts_$schedule
-    [ "$schedule" = table2 ] && tag=mc_fixed_starts_table2_ph20_shipped;;
-  inverted-pendulum) config=inverted_pendulum_kinematic.toml; params=(0.5 0.8 1.0 1.2 1.5); eval_base=20000; tag=ip_kinematic_mirror;;
+  mountain-car) config=configs/mountain_car.toml; params=(2.0 2.5 3.0 3.5 4.0); eval_base=0; tag=mc_fixed_starts_$schedule
+    [ "$schedule" = table2 ] && tag=mc_fixed_starts_table2_ph20_shipped
+    [ "$schedule" = ip-priors ] && config=results/zero_data_probes_s9/mc_gen.toml && tag=mc_ip_priors;;
+  inverted-pendulum) config=configs/inverted_pendulum_kinematic.toml; params=(0.5 0.8 1.0 1.2 1.5); eval_base=20000; tag=ip_kinematic_mirror;;
+  acrobot) config=configs/acrobot_random_models.toml; params=(0.15 0.2 0.25 0.3 0.4); eval_base=20000; tag=acrobot_generated;;
 esac
 [ -f "$queue" ] || if [ -n "${JOBS:-}" ]; then tr ',' '\n' <<< "$JOBS"; else for s in 0 1 2 3 4; do for v in norm rc5; do echo "$v $s"; done; done; fi > "$queue"
 redm="$root/target/release/redm"; bin=$(git -C "$root" rev-parse --short HEAD)
@@ -49,12 +60,13 @@ job() {
     ph20) extra=(--set redm.planner_horizon=20);;
     ph20l) extra=(--set redm.planner_horizon=20 --set redm.lambda=0.05);;
     std) extra=(--set encoder.standardize_inputs=true);;
-    kl) extra=(--set redm.generator.lr=1e-4 --set redm.generator.target_kl=0.02);;
+    kl|kl-s34) extra=(--set redm.generator.lr=1e-4 --set redm.generator.target_kl=0.02)
+      grep -q '^desired_kl' "$root/$config" && extra+=(--set redm.generator.desired_kl=);;
     adaptive) extra=(--set redm.generator.lr=1e-3 --set redm.generator.desired_kl=0.01);;
-    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl or adaptive, not $v" >&2; return 1;;
+    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl, kl-s34 or adaptive, not $v" >&2; return 1;;
   esac
   local t0=$SECONDS eval_seed=$((eval_base + s))
-  "$redm" train --task "$task" --seed "$s" --threads 1 --config "$root/configs/$config" \
+  "$redm" train --task "$task" --seed "$s" --threads 1 --config "$root/$config" \
     "${sched[@]}" --set eval.episodes=5 \
     --set "run.runs_dir=\"$dir\"" "${extra[@]}" > "$dir.train.log" 2>&1
   local train_s=$((SECONDS - t0)) run; run=$(ls -d "$dir/$task"/redm/*/ | head -1)
