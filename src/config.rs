@@ -288,10 +288,11 @@ fn apply_override(table: &mut toml::Table, defaults: &toml::Table, ov: &Override
         if default.is_some_and(|t| t.contains_key(parts[parts.len() - 1])) {
             bail!("{origin}: key `{key}` has a default value; set it to one instead of removing it");
         }
+        let not_set = || anyhow!("{origin}: key `{key}` is not set, so there is nothing to remove");
         for p in &parts[..parts.len() - 1] {
-            cur = cur.get_mut(*p).and_then(toml::Value::as_table_mut).ok_or_else(|| anyhow!("{origin}: key `{key}` is not set, so there is nothing to remove"))?;
+            cur = cur.get_mut(*p).and_then(toml::Value::as_table_mut).ok_or_else(not_set)?;
         }
-        cur.remove(parts[parts.len() - 1]).ok_or_else(|| anyhow!("{origin}: key `{key}` is not set, so there is nothing to remove"))?;
+        cur.remove(parts[parts.len() - 1]).ok_or_else(not_set)?;
         return Ok(key.to_string());
     }
     // A TOML literal if it parses as one (numbers, booleans, quoted strings, arrays), else a string.

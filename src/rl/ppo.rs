@@ -602,30 +602,37 @@ mod tests {
         assert!((batch.clipped_fraction(&rewards, &alive.ones_like()) - 1.0 / 6.0).abs() < 1e-12);
     }
 
-    /// On a one-step problem with reward -(a - 0.7)², PPO moves the Gaussian mean to 0.7.
-    #[test]
-    fn ppo_update_improves_a_one_step_bandit() {
-        tch::manual_seed(0);
+    /// `updates` PPO updates on a one-step problem with reward -(a - 0.7)² from seed `seed`; returns
+    /// each update's stats and the policy's final mean at observation 0.
+    fn bandit(seed: i64, lr: f64, cfg: &PpoConfig, updates: usize) -> (Vec<PpoStats>, f64) {
+        tch::manual_seed(seed);
         let vs = nn::VarStore::new(Device::Cpu);
         let policy = GaussianMlpPolicy::new(vs.root(), 2, 1, &[16]);
         let critic = value_net(vs.root() / "critic", 2, &[16]);
-        let mut opt = Adam::for_stores(&[&vs], AdamConfig::lr(3e-3)).unwrap();
-        let cfg = PpoConfig { minibatches: 4, ..Default::default() };
-        for _ in 0..40 {
-            let obs = Tensor::randn([256, 2], (Kind::Float, Device::Cpu));
-            let (act, lp) = tch::no_grad(|| {
-                let (m, s) = policy.dist(&obs);
-                let a = &m + s.exp() * m.randn_like();
-                let lp = log_prob(&a, &m, &s);
-                (a, lp)
-            });
-            let r = -(act.squeeze_dim(1) - 0.7).square();
-            let v = tch::no_grad(|| critic.forward(&obs).view([-1]));
-            let batch = PpoBatch { obs, actions: act, log_probs: lp, advantages: &r - &v, returns: r, values: v };
-            update(&policy, &|x: &Tensor| critic.forward(x), &mut opt, &batch, &cfg);
-        }
+        let mut opt = Adam::for_stores(&[&vs], AdamConfig::lr(lr)).unwrap();
+        let stats = (0..updates)
+            .map(|_| {
+                let obs = Tensor::randn([256, 2], (Kind::Float, Device::Cpu));
+                let (act, lp) = tch::no_grad(|| {
+                    let (m, s) = policy.dist(&obs);
+                    let a = &m + s.exp() * m.randn_like();
+                    let lp = log_prob(&a, &m, &s);
+                    (a, lp)
+                });
+                let r = -(act.squeeze_dim(1) - 0.7).square();
+                let v = tch::no_grad(|| critic.forward(&obs).view([-1]));
+                let batch = PpoBatch { obs, actions: act, log_probs: lp, advantages: &r - &v, returns: r, values: v };
+                update(&policy, &|x: &Tensor| critic.forward(x), &mut opt, &batch, cfg)
+            })
+            .collect();
         let (m, _) = policy.dist(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)));
-        let m = f64::try_from(m).unwrap();
+        (stats, f64::try_from(m).unwrap())
+    }
+
+    /// On the bandit PPO moves the Gaussian mean to 0.7.
+    #[test]
+    fn ppo_update_improves_a_one_step_bandit() {
+        let (_, m) = bandit(0, 3e-3, &PpoConfig { minibatches: 4, ..Default::default() }, 40);
         assert!((m - 0.7).abs() < 0.15, "mean {m}");
     }
 
@@ -650,30 +657,10 @@ mod tests {
         assert!(PpoConfig { desired_kl: Some(0.01), anneal_lr: false, ..Default::default() }.validate("ppo").is_ok());
     }
 
-    /// Bandit updates of [`ppo_update_improves_a_one_step_bandit`] at a step size `lr`; returns each
-    /// update's mean approx KL and the rate after it.
+    /// Each bandit update's mean approx KL and the rate after it.
     fn bandit_updates(lr: f64, desired_kl: Option<f64>, updates: usize) -> Vec<(f64, f64)> {
-        tch::manual_seed(1);
-        let vs = nn::VarStore::new(Device::Cpu);
-        let policy = GaussianMlpPolicy::new(vs.root(), 2, 1, &[16]);
-        let critic = value_net(vs.root() / "critic", 2, &[16]);
-        let mut opt = Adam::for_stores(&[&vs], AdamConfig::lr(lr)).unwrap();
         let cfg = PpoConfig { minibatches: 4, update_epochs: 5, anneal_lr: false, desired_kl, ..Default::default() };
-        (0..updates)
-            .map(|_| {
-                let obs = Tensor::randn([256, 2], (Kind::Float, Device::Cpu));
-                let (act, lp) = tch::no_grad(|| {
-                    let (m, s) = policy.dist(&obs);
-                    let a = &m + s.exp() * m.randn_like();
-                    (a.shallow_clone(), log_prob(&a, &m, &s))
-                });
-                let r = -(act.squeeze_dim(1) - 0.7).square();
-                let v = tch::no_grad(|| critic.forward(&obs).view([-1]));
-                let batch = PpoBatch { obs, actions: act, log_probs: lp, advantages: &r - &v, returns: r, values: v };
-                let st = update(&policy, &|x: &Tensor| critic.forward(x), &mut opt, &batch, &cfg);
-                (st.approx_kl, st.lr)
-            })
-            .collect()
+        bandit(1, lr, &cfg, updates).0.iter().map(|st| (st.approx_kl, st.lr)).collect()
     }
 
     /// A step size 30x too large leaves the trust region at a fixed rate; the adaptive rate cuts it
