@@ -77,6 +77,9 @@ impl<'a> ContextActor<'a> {
 
     /// Loads `policy.pt` with its `policy.json` (written by `redm export`).
     pub fn from_torchscript(path: &Path, task: Task, device: Device) -> Result<ContextActor<'static>> {
+        if !path.is_file() {
+            bail!("{}: no such policy file (`redm export` writes <run dir>/export/policy.pt; --policy also takes the run directory itself)", path.display());
+        }
         let json_path = path.with_file_name("policy.json");
         let spec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_path).with_context(|| format!("reading {} (written next to policy.pt by redm export)", json_path.display()))?)
             .with_context(|| format!("{}: not JSON", json_path.display()))?;

@@ -1,5 +1,5 @@
 //! The `redm` binary end to end: eval through the bridge, config errors before any run dir exists,
-//! and the message a missing venv gives.
+//! and the messages a missing venv or policy file gives.
 
 use std::path::Path;
 use std::process::Command;
@@ -58,6 +58,16 @@ fn bad_config_fails_before_creating_a_run_dir() {
     let o = redm(&["eval", "--task", "cartpole"], d.path());
     assert!(!o.status.success());
     assert!(text(&o).contains("--task cartpole"), "{}", text(&o));
+    assert!(!d.path().join("runs").exists());
+}
+
+#[test]
+fn a_missing_policy_file_is_named_with_where_exports_live() {
+    let d = tempfile::tempdir().unwrap();
+    let o = redm(&["eval", "--task", "hopper", "--policy", "run/policy.pt", "--quiet"], d.path());
+    assert!(!o.status.success());
+    let t = text(&o);
+    assert!(t.contains("run/policy.pt: no such policy file") && t.contains("export/policy.pt"), "{t}");
     assert!(!d.path().join("runs").exists());
 }
 
