@@ -276,23 +276,21 @@ fn apply_override(table: &mut toml::Table, defaults: &toml::Table, ov: &Override
     if parts.iter().any(|p| p.is_empty()) || parts.len() < 2 {
         bail!("{origin}: expected `section.key=value`, got key `{key}`");
     }
+    let (&last, sections) = parts.split_last().expect("at least two parts");
     let mut cur = table;
     // `key=` (nothing after `=`) removes an optional key such as `ppo.target_kl` (none). Keys
     // with a default value are refused: a section's own defaults (ReDM's generator) would not
     // come back.
     if raw.trim().is_empty() {
-        let mut default = Some(defaults);
-        for p in &parts[..parts.len() - 1] {
-            default = default.and_then(|t| t.get(*p)).and_then(toml::Value::as_table);
-        }
-        if default.is_some_and(|t| t.contains_key(parts[parts.len() - 1])) {
+        let default = sections.iter().try_fold(defaults, |t, p| t.get(*p)?.as_table());
+        if default.is_some_and(|t| t.contains_key(last)) {
             bail!("{origin}: key `{key}` has a default value; set it to one instead of removing it");
         }
         let not_set = || anyhow!("{origin}: key `{key}` is not set, so there is nothing to remove");
-        for p in &parts[..parts.len() - 1] {
+        for p in sections {
             cur = cur.get_mut(*p).and_then(toml::Value::as_table_mut).ok_or_else(not_set)?;
         }
-        cur.remove(parts[parts.len() - 1]).ok_or_else(not_set)?;
+        cur.remove(last).ok_or_else(not_set)?;
         return Ok(key.to_string());
     }
     // A TOML literal if it parses as one (numbers, booleans, quoted strings, arrays), else a string.
@@ -301,13 +299,13 @@ fn apply_override(table: &mut toml::Table, defaults: &toml::Table, ov: &Override
         .ok()
         .and_then(|mut t| t.remove("v"))
         .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
-    for p in &parts[..parts.len() - 1] {
+    for p in sections {
         let entry = cur.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
         cur = entry
             .as_table_mut()
             .ok_or_else(|| anyhow!("{origin}: `{p}` is a value, not a section"))?;
     }
-    cur.insert(parts[parts.len() - 1].to_string(), value);
+    cur.insert(last.to_string(), value);
     Ok(key.to_string())
 }
 
