@@ -109,6 +109,9 @@ pub struct OfflineConfig {
     /// the supervised ensemble: with 5 epochs a HalfCheetah candidate is far from the data, Eq. 4
     /// turns it adversarial and ReDM-o falls below MAPLE (results/limited_data, session 12).
     pub pretrain_epochs: usize,
+    /// Eq. 4's likelihood term pulls a candidate back to its pre-fit's data NLL but not past it
+    /// (`rehearsal::likelihood_term`); false: Eq. 4 as written.
+    pub likelihood_floor: bool,
     /// TD3+BC updates for the planner π_b.
     pub planner_steps: usize,
     /// Std of π_b's Gaussian exploration noise as a fraction of the action bound (TD3: 0.1).
@@ -153,6 +156,7 @@ impl Default for OfflineConfig {
             generation_interval: 10,
             alpha_star: 0.01,
             pretrain_epochs: 200,
+            likelihood_floor: false,
             planner_steps: 20_000,
             planner_noise: 0.1,
             model_buffer: 250_000,
@@ -417,9 +421,9 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         // Where the epoch's time goes, logged with its metrics.
         let mut gen_seconds = 0.0;
         if cfg.algo == OfflineAlgo::RedmO && (epoch - 1) % cfg.generation_interval.max(1) == 0 {
-            let guide = OfflineGuide { data: &t, planner: &planner_fn, alpha_star: cfg.alpha_star, pretrain: crate::dynamics::DynamicsConfig { members: 1, elites: 1, max_epochs: cfg.pretrain_epochs, predict_reward: false, ..dcfg.clone() }, nll_batch: config.dynamics.batch_size, seed: config.run.seed + epoch as u64 };
+            let guide = OfflineGuide { data: &t, planner: &planner_fn, alpha_star: cfg.alpha_star, pretrain: crate::dynamics::DynamicsConfig { members: 1, elites: 1, max_epochs: cfg.pretrain_epochs, predict_reward: false, ..dcfg.clone() }, nll_batch: config.dynamics.batch_size, likelihood_floor: cfg.likelihood_floor, seed: config.run.seed + epoch as u64 };
             let (model, gen) = rehearsal::generate_candidate(task, &redm_cfg, &sac, Some(&guide), device)?;
-            metrics.log("generation", &record! {"epoch" => epoch, "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean, "nll" => gen.ppo.aux_loss, "value_loss" => gen.ppo.value_loss, "explained_var" => gen.ppo.explained_variance, "approx_kl" => gen.ppo.approx_kl, "lr" => gen.ppo.lr, "reward_clip_fraction" => gen.reward_clip_fraction, "pretrain_epochs" => gen.pretrain_epochs, "seconds" => gen.seconds})?;
+            metrics.log("generation", &record! {"epoch" => epoch, "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean, "nll" => gen.ppo.aux_loss, "value_loss" => gen.ppo.value_loss, "explained_var" => gen.ppo.explained_variance, "approx_kl" => gen.ppo.approx_kl, "lr" => gen.ppo.lr, "reward_clip_fraction" => gen.reward_clip_fraction, "pretrain_epochs" => gen.pretrain_epochs, "data_nll_prefit" => gen.data_nll_prefit, "data_nll" => gen.data_nll, "seconds" => gen.seconds})?;
             candidates.push(model);
             set = GaussianEnsemble::stack(&candidates.iter().collect::<Vec<_>>())?;
             gen_seconds = gen.seconds;

@@ -583,6 +583,10 @@ pub struct GenerationStats {
     pub ppo: ppo::PpoStats,
     /// ReDM-o: epochs the supervised pre-fit ran (Algorithm 5 line 2) before early stopping.
     pub pretrain_epochs: usize,
+    /// ReDM-o: the candidate's data NLL loss after the pre-fit and after generation
+    /// ([`OfflineGuide::probe_nll`]).
+    pub data_nll_prefit: f64,
+    pub data_nll: f64,
     /// With `normalize_reward`: the fraction of live steps whose scaled reward hit the ±10 clip,
     /// averaged over the E_model epochs.
     pub reward_clip_fraction: f64,
@@ -650,6 +654,9 @@ pub struct OfflineGuide<'a> {
     pub pretrain: DynamicsConfig,
     /// Data rows per PPO minibatch for the likelihood term.
     pub nll_batch: i64,
+    /// The likelihood term only pulls the candidate back to its pre-fit's data NLL, never past
+    /// it ([`likelihood_term`]).
+    pub likelihood_floor: bool,
     pub seed: u64,
 }
 
@@ -658,6 +665,38 @@ impl OfflineGuide<'_> {
     pub fn starts(&self, n: i64) -> Tensor {
         let rows = self.data.obs.size()[0];
         self.data.obs.index_select(0, &Tensor::randint(rows, [n], (Kind::Int64, self.data.obs.device())))
+    }
+
+    /// `model`'s NLL loss on the data rows `idx`.
+    fn nll_at(&self, model: &GaussianEnsemble, idx: &Tensor) -> Tensor {
+        let (s, a, s2) = (self.data.obs.index_select(0, idx), self.data.actions.index_select(0, idx), self.data.next_obs.index_select(0, idx));
+        model.nll_loss(&s.unsqueeze(0), &a.unsqueeze(0), &((s2 - &s) / model.delta_scale()).unsqueeze(0))
+    }
+
+    /// The data NLL that [`GenerationStats`] reports and the floor of [`likelihood_term`]: every
+    /// row, or [`NLL_PROBE_ROWS`] evenly spaced ones of a larger dataset (a small forward), without
+    /// gradients and without drawing random numbers (the run's streams stay those of Eq. 4 alone).
+    fn probe_nll(&self, model: &GaussianEnsemble) -> Result<f64> {
+        let rows = self.data.obs.size()[0];
+        let step = (rows + NLL_PROBE_ROWS - 1) / NLL_PROBE_ROWS;
+        let idx = Tensor::arange_start_step(0, rows, step.max(1), (Kind::Int64, self.data.obs.device()));
+        Ok(f64::try_from(tch::no_grad(|| self.nll_at(model, &idx)))?)
+    }
+}
+
+/// Rows of the data NLL probe (the pre-fit's floor and the reported NLL after generation).
+const NLL_PROBE_ROWS: i64 = 8192;
+
+/// Eq. 4's likelihood term for a minibatch NLL `nll`. Without a floor: `nll` itself, as Eq. 4.
+/// With the pre-fit's data NLL as `floor`: max(0, nll − floor), so the term stops where the
+/// early-stopped pre-fit stopped. Eq. 4's plain term keeps fitting a few hundred transitions
+/// past that point (hopper-random-200: NLL −2.6 → −4.0 in five generation epochs), sharpening the
+/// candidate's variance and moving its means off the data, which is what made its PPO updates'
+/// KL reach 100–400 (results/limited_data, session 35).
+pub fn likelihood_term(nll: Tensor, floor: Option<f64>) -> Tensor {
+    match floor {
+        Some(f) => (nll - f).relu(),
+        None => nll,
     }
 }
 
@@ -670,8 +709,10 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
     if let Some(g) = guide {
         let mut rng = crate::run::seed_everything(g.seed);
         stats.pretrain_epochs = model.fit(&g.data.obs, &g.data.actions, &g.data.next_obs, None, &g.pretrain, &mut rng, None)?.epochs;
+        stats.data_nll_prefit = g.probe_nll(&model)?;
     }
     let model = model;
+    let floor = guide.filter(|g| g.likelihood_floor).map(|_| stats.data_nll_prefit);
     let planner = guide.map_or(Behaviour::Uniform { per_state: cfg.planner_trajectories, min_scale: cfg.planner_min_scale }, |g| Behaviour::Planner(g.planner));
     if cfg.ablation == Ablation::RandomModels {
         stats.seconds = start.elapsed().as_secs_f64();
@@ -736,12 +777,7 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
         };
         let value_fn = |x: &Tensor| value.forward(x);
         // Eq. 4: α* (generation objective) - log-likelihood of a data minibatch under the model.
-        let nll = |g: &OfflineGuide| {
-            let idx = Tensor::randint(g.data.obs.size()[0], [g.nll_batch], (Kind::Int64, device));
-            let (s, a, s2) = (g.data.obs.index_select(0, &idx), g.data.actions.index_select(0, &idx), g.data.next_obs.index_select(0, &idx));
-            model.nll_loss(&s.unsqueeze(0), &a.unsqueeze(0), &((s2 - &s) / model.delta_scale()).unsqueeze(0))
-        };
-        let aux = || guide.map_or_else(|| Tensor::zeros([], (Kind::Float, device)), nll);
+        let aux = || guide.map_or_else(|| Tensor::zeros([], (Kind::Float, device)), |g| likelihood_term(g.nll_at(&model, &Tensor::randint(g.data.obs.size()[0], [g.nll_batch], (Kind::Int64, device))), floor));
         let reg = guide.map(|g| ppo::Regulariser { pg_weight: g.alpha_star, aux: &aux });
         let st = ppo::update_regularised(&model as &dyn GaussianPolicy, &value_fn, &mut opt, &batch, gcfg, reg.as_ref());
         stats.reward_clip_fraction += clipped / cfg.e_model as f64;
@@ -752,6 +788,9 @@ pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option
             stats.policy_reward_in_model = masked_mean(&Tensor::stack(&r.reward, 0));
             stats.ppo = st;
         }
+    }
+    if let Some(g) = guide {
+        stats.data_nll = g.probe_nll(&model)?;
     }
     stats.seconds = start.elapsed().as_secs_f64();
     Ok((model, stats))
@@ -1348,6 +1387,49 @@ mod tests {
         let lp = ppo::log_prob(&b.actions, &mean, &log_std);
         let gap = f64::try_from((&lp - &b.log_probs).abs().max()).unwrap();
         assert!(b.obs.size()[0] > n && gap < 1e-3, "{} rows, max |log-prob gap| {gap}", b.obs.size()[0]);
+    }
+
+    /// The floored term is Eq. 4's NLL above the floor, with its gradient, and nothing (no
+    /// gradient either) below it.
+    #[test]
+    fn likelihood_floor_cuts_the_term_and_its_gradient_below_the_pre_fit() {
+        let x = Tensor::from_slice(&[1.5f32]).set_requires_grad(true);
+        let nll = || (&x * &x).sum(Kind::Float);
+        let grad = |loss: Tensor| f64::try_from(&Tensor::run_backward(&[loss], &[&x], false, false)[0]).unwrap();
+        assert_eq!(f64::try_from(likelihood_term(nll(), None)).unwrap(), 2.25);
+        assert_eq!(grad(likelihood_term(nll(), None)), 3.0);
+        assert!((f64::try_from(likelihood_term(nll(), Some(2.0))).unwrap() - 0.25).abs() < 1e-6);
+        assert_eq!(grad(likelihood_term(nll(), Some(2.0))), 3.0);
+        assert_eq!(f64::try_from(likelihood_term(nll(), Some(3.0))).unwrap(), 0.0);
+        assert_eq!(grad(likelihood_term(nll(), Some(3.0))), 0.0);
+    }
+
+    /// Algorithm 5's generation with only the likelihood term (α* = 0) on 200 transitions of a
+    /// linear system: Eq. 4 as written fits the candidate far past its short pre-fit; with the
+    /// floor the data NLL stays near where the pre-fit left it.
+    #[test]
+    fn likelihood_floor_stops_generation_fitting_past_the_pre_fit() {
+        let task = Task::InvertedPendulum;
+        let config = Config::shipped(task, &[]).unwrap();
+        let sac = new_policy(&config, Device::Cpu).unwrap();
+        let cfg = RedmConfig { e_model: 4, generation_rollouts: 16, planner_trajectories: 4, ..config.redm.clone() };
+        let f = (Kind::Float, Device::Cpu);
+        tch::manual_seed(3);
+        let (obs, actions) = (Tensor::randn([200, 4], f) * 0.1, Tensor::rand([200, 1], f) * 6.0 - 3.0);
+        let next_obs = &obs * 0.98 + actions.repeat([1, 4]) * 0.01 + Tensor::randn([200, 4], f) * 0.002;
+        let zeros = Tensor::zeros([200], f);
+        let data = OfflineTensors { obs, actions, next_obs, rewards: zeros.copy(), terminals: zeros.copy(), timeouts: zeros };
+        let planner = |s: &Tensor| Tensor::zeros([s.size()[0], 1], (Kind::Float, s.device()));
+        let drop = |likelihood_floor: bool| {
+            let pretrain = DynamicsConfig { members: 1, elites: 1, max_epochs: 2, predict_reward: false, ..config.dynamics.clone() };
+            let guide = OfflineGuide { data: &data, planner: &planner, alpha_star: 0.0, pretrain, nll_batch: 64, likelihood_floor, seed: 1 };
+            tch::manual_seed(4);
+            let (_, stats) = generate_candidate(task, &cfg, &sac, Some(&guide), Device::Cpu).unwrap();
+            assert!(stats.data_nll_prefit.is_finite() && stats.data_nll.is_finite(), "{stats:?}");
+            stats.data_nll_prefit - stats.data_nll
+        };
+        let (free, floored) = (drop(false), drop(true));
+        assert!(free > 1.0 && floored < 0.2 * free, "NLL fell by {free} without the floor, {floored} with it");
     }
 
     /// `k` fresh candidates with mean-output gain `gain`, stacked into one rollout ensemble.
