@@ -110,7 +110,10 @@ pub struct OfflineConfig {
     /// turns it adversarial and ReDM-o falls below MAPLE (results/limited_data, session 12).
     pub pretrain_epochs: usize,
     /// Eq. 4's likelihood term pulls a candidate back to its pre-fit's data NLL but not past it
-    /// (`rehearsal::likelihood_term`); false: Eq. 4 as written.
+    /// (`rehearsal::likelihood_term`); false: Eq. 4 as written, the default: with the floor
+    /// hopper-random-200 scored 5.8 against 7.2 and halfcheetah-random-200 no better (seeds 0 / 1),
+    /// since the term's extra fitting is what fits the early-stopped pre-fits (results/limited_data,
+    /// session 36).
     pub likelihood_floor: bool,
     /// TD3+BC updates for the planner π_b.
     pub planner_steps: usize,
