@@ -690,9 +690,10 @@ const NLL_PROBE_ROWS: i64 = 8192;
 /// Eq. 4's likelihood term for a minibatch NLL `nll`. Without a floor: `nll` itself, as Eq. 4.
 /// With the pre-fit's data NLL as `floor`: max(0, nll − floor), so the term stops where the
 /// early-stopped pre-fit stopped. Eq. 4's plain term keeps fitting a few hundred transitions
-/// past that point (hopper-random-200: NLL −2.6 → −4.0 in five generation epochs), sharpening the
-/// candidate's variance and moving its means off the data, which is what made its PPO updates'
-/// KL reach 100–400 (results/limited_data, session 35).
+/// past that point (hopper-random-200: NLL −2.6 → −4.0 in five generation epochs, PPO KLs of
+/// 100–400; session 35). Measured against Eq. 4 (session 36): no better on halfcheetah-random-200,
+/// worse on hopper-random-200, because that extra fitting is what fits the early-stopped pre-fits;
+/// hence off by default (results/limited_data).
 pub fn likelihood_term(nll: Tensor, floor: Option<f64>) -> Tensor {
     match floor {
         Some(f) => (nll - f).relu(),
