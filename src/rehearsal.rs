@@ -514,14 +514,35 @@ const BRANCH_CHUNK_ROWS: i64 = 8192;
 /// Returns of `k` branches from each row of `s` [R, o] ([`branch_return`] on the rows repeated `k`
 /// times, one chunk of rows at a time), [R, k]. Every branch from a row sees that row's model noise
 /// `noise[t]` [R, o]; `window` holds the policy's context windows at `s` for policy branches.
-/// Uniform actions are drawn for all rows before chunking, in the order one batch would draw them.
+/// Uniform actions are drawn for all rows, in the order one batch would draw them; then only the
+/// live rows branch, since a terminal row's branches return 0 whatever they do (InvertedPendulum:
+/// 95 % of the generated states of a first generation are terminal). Policy and π_b branches
+/// draw their actions as they go, so skipping rows would change the run's random streams: there
+/// every row branches.
 #[allow(clippy::too_many_arguments)]
 fn branch_returns(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor, k: i64, who: Behaviour, window: Option<(&Tensor, &Tensor)>, noise: &[Tensor], gamma: f64) -> Tensor {
-    let rows = s.size()[0];
-    let drawn: Vec<Tensor> = match who {
-        Behaviour::Uniform { per_state, min_scale } => noise.iter().map(|_| uniform_actions(task, rows * k, per_state, min_scale, s.device())).collect(),
-        _ => vec![],
+    let Behaviour::Uniform { per_state, min_scale } = who else {
+        return branch_chunks(model, task, s, live, k, who, window, noise, gamma);
     };
+    let rows = s.size()[0];
+    let drawn: Vec<Tensor> = noise.iter().map(|_| uniform_actions(task, rows * k, per_state, min_scale, s.device()).view([rows, k, -1])).collect();
+    let idx = live.gt(0.5).nonzero().squeeze_dim(-1);
+    let n = idx.size()[0];
+    let returns = Tensor::zeros([rows, k], (Kind::Float, s.device()));
+    if n == 0 {
+        return returns;
+    }
+    let pick = |t: &Tensor| t.index_select(0, &idx);
+    let given: Vec<Tensor> = drawn.iter().map(|a| pick(a).view([n * k, -1])).collect();
+    let eps: Vec<Tensor> = noise.iter().map(pick).collect();
+    returns.index_copy(0, &idx, &branch_chunks(model, task, &pick(s), &pick(live), k, Behaviour::Given(&given), None, &eps, gamma))
+}
+
+/// [`branch_returns`] of every row, BRANCH_CHUNK_ROWS branch rows at a time (`Given` actions are
+/// `[R·k, a]`, row-major over the rows' branches).
+#[allow(clippy::too_many_arguments)]
+fn branch_chunks(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor, k: i64, who: Behaviour, window: Option<(&Tensor, &Tensor)>, noise: &[Tensor], gamma: f64) -> Tensor {
+    let rows = s.size()[0];
     let per_chunk = (BRANCH_CHUNK_ROWS / k).max(1);
     let parts: Vec<Tensor> = (0..rows)
         .step_by(per_chunk as usize)
@@ -529,8 +550,11 @@ fn branch_returns(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tenso
             let n = per_chunk.min(rows - start);
             let part = |t: &Tensor| t.narrow(0, start, n).repeat_interleave_self_int(k, 0, None);
             let eps: Vec<Tensor> = noise.iter().map(part).collect();
-            let given: Vec<Tensor> = drawn.iter().map(|a| a.narrow(0, start * k, n * k)).collect();
-            let who = if drawn.is_empty() { who } else { Behaviour::Given(&given) };
+            let given: Vec<Tensor> = match who {
+                Behaviour::Given(actions) => actions.iter().map(|a| a.narrow(0, start * k, n * k)).collect(),
+                _ => vec![],
+            };
+            let who = if given.is_empty() { who } else { Behaviour::Given(&given) };
             let win = window.map_or_else(|| ContextWindow::new(1, 0, 1, s.device()), |(w, v)| ContextWindow { window: part(w), valid: part(v) });
             branch_return(model, task, &part(s), &part(live), who, win, &eps, gamma).view([n, k])
         })
@@ -1504,15 +1528,17 @@ mod tests {
         }
     }
 
+    /// The planner's branches, chunked and from the live rows only, are those of one batch over
+    /// every row (where a terminal row's branches return 0).
     #[test]
-    fn chunked_planner_branches_equal_one_batch() {
+    fn chunked_planner_branches_of_live_rows_equal_one_batch() {
         let cfg = RedmConfig { model_gain: vec![20.0], ..RedmConfig::default() };
         let task = Task::InvertedPendulum;
         let m = new_candidate(task, &cfg, Device::Cpu).unwrap();
-        // 300 states x 50 branches = 15000 rows: two chunks.
-        let (rows, k) = (300, 50);
+        // 400 states x 50 branches, ~300 of them live: two chunks of live rows.
+        let (rows, k) = (400, 50);
         let s = Tensor::randn([rows, 4], (Kind::Float, Device::Cpu)) * 0.05;
-        let live = Tensor::rand([rows], (Kind::Float, Device::Cpu)).gt(0.1).to_kind(Kind::Float);
+        let live = Tensor::rand([rows], (Kind::Float, Device::Cpu)).gt(0.25).to_kind(Kind::Float);
         let noise: Vec<Tensor> = (0..3).map(|_| Tensor::randn([rows, 4], (Kind::Float, Device::Cpu))).collect();
         let who = Behaviour::Uniform { per_state: k, min_scale: 0.1 };
         tch::manual_seed(7);
@@ -1524,8 +1550,13 @@ mod tests {
         let whole = branch_return(&m, task, &rep(&s), &rep(&live), Behaviour::Given(&actions), ContextWindow::new(1, 0, 1, Device::Cpu), &eps, 0.99).view([rows, k]);
         assert_eq!(chunked.size(), [rows, k]);
         assert!(bool::try_from(chunked.allclose(&whole, 1e-5, 1e-5, false)).unwrap());
-        // The returns vary across branches (the comparison is not of constants).
-        assert!(f64::try_from(whole.std(true)).unwrap() > 0.1);
+        // The returns vary across the live rows' branches (the comparison is not of constants).
+        let alive_rows = live.gt(0.5).nonzero().squeeze_dim(-1);
+        assert!(f64::try_from(whole.index_select(0, &alive_rows).std(true)).unwrap() > 0.1);
+        // No live row: every return is 0, in the same shape.
+        let none = branch_returns(&m, task, &s, &live.zeros_like(), k, who, None, &noise, 0.99);
+        assert_eq!(none.size(), [rows, k]);
+        assert_eq!(f64::try_from(none.abs().sum(Kind::Float)).unwrap(), 0.0);
     }
 
     /// Two chunks and a remainder of rows give what one forward of the ensemble over all rows
