@@ -150,16 +150,24 @@ def collect_epoch(task, cfg, policy, model, value):
 
         def branches(reps, steps, act_fn, win):
             # As redm's `branch_returns`: uniform actions (act_fn taking a row count) are drawn for
-            # all rows first, then the branches of BRANCH_CHUNK_ROWS rows run one chunk at a time.
-            drawn = [act_fn(rows * reps) for _ in range(steps)] if win is None else None
+            # all rows first and only the live rows branch (a terminal row's branches return 0);
+            # policy branches run from every row. The branches of BRANCH_CHUNK_ROWS rows run one
+            # chunk at a time.
+            if win is None:
+                drawn = [act_fn(rows * reps).view(rows, reps, -1) for _ in range(steps)]
+                idx = (live > 0.5).nonzero().squeeze(-1)
+                drawn = [d[idx].reshape(-1, d.shape[-1]) for d in drawn]
+                src, src_live, eps_all = nxt[idx], live[idx], [e[idx] for e in noise[:steps]]
+            else:
+                drawn, idx, src, src_live, eps_all = None, None, nxt, live, noise[:steps]
             per = max(BRANCH_CHUNK_ROWS // reps, 1)
             out = []
-            for start in range(0, rows, per):
+            for start in range(0, src.shape[0], per):
                 part = lambda t: t[start : start + per].repeat_interleave(reps, 0)  # noqa: E731
-                s, alive = part(nxt), part(live)
+                s, alive = part(src), part(src_live)
                 w = None if win is None else Window(0, 0, 0, part(win[0]), part(win[1]))
                 ret, disc = torch.zeros_like(alive), 1.0
-                for t, eps in enumerate(noise[:steps]):
+                for t, eps in enumerate(eps_all):
                     act = drawn[t][start * reps : start * reps + s.shape[0]] if drawn else act_fn(s, w)
                     sn = task.clip(model.step_with_noise(s, act, part(eps))[0])
                     ret += task.reward(s, act, sn) * alive * disc
@@ -169,7 +177,12 @@ def collect_epoch(task, cfg, policy, model, value):
                     disc *= cfg["planner_gamma"]
                     s = sn
                 out.append(ret.view(-1, reps))
-            return torch.cat(out)
+            if idx is None:
+                return torch.cat(out)
+            returns = torch.zeros(rows, reps)
+            if out:
+                returns[idx] = torch.cat(out)
+            return returns
 
         c = cfg["rc_samples"]
         rc_win = (torch.stack(r["win"]).view(rows, k, -1), torch.stack(r["valid"]).view(rows, k))
