@@ -13,7 +13,8 @@
 //!   after every iteration.
 //!
 //! Rollouts run under `no_grad`, batched over trajectories, candidate models (stacked into one
-//! ensemble), planner trajectories and time.
+//! ensemble), planner trajectories and time; the random planner branches only from live (not
+//! terminal) generated states.
 
 use crate::checkpoint::write_atomic;
 use crate::config::Config;
