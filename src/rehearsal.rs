@@ -551,11 +551,14 @@ fn branch_chunks(model: &GaussianEnsemble, task: Task, s: &Tensor, live: &Tensor
             let n = per_chunk.min(rows - start);
             let part = |t: &Tensor| t.narrow(0, start, n).repeat_interleave_self_int(k, 0, None);
             let eps: Vec<Tensor> = noise.iter().map(part).collect();
-            let given: Vec<Tensor> = match who {
-                Behaviour::Given(actions) => actions.iter().map(|a| a.narrow(0, start * k, n * k)).collect(),
-                _ => vec![],
+            let given: Vec<Tensor>;
+            let who = match who {
+                Behaviour::Given(actions) => {
+                    given = actions.iter().map(|a| a.narrow(0, start * k, n * k)).collect();
+                    Behaviour::Given(&given)
+                }
+                other => other,
             };
-            let who = if given.is_empty() { who } else { Behaviour::Given(&given) };
             let win = window.map_or_else(|| ContextWindow::new(1, 0, 1, s.device()), |(w, v)| ContextWindow { window: part(w), valid: part(v) });
             branch_return(model, task, &part(s), &part(live), who, win, &eps, gamma).view([n, k])
         })
