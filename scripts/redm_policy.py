@@ -144,14 +144,26 @@ class SelfAttention(nn.Module):
         self.proj = nn.Linear(d, d)
         self.heads = heads
 
-    def forward(self, x, allowed, last_only=False):
+    def forward(self, x, allowed):
         n, l, d = x.shape
         # The 3d outputs of qkv are [q | k | v], each split into heads.
         q, k, v = self.qkv(x).view(n, l, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        if last_only:
-            q, allowed = q[:, :, -1:], allowed[:, :, -1:]
         att = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
-        return self.proj(att.transpose(1, 2).reshape(n, q.shape[2], d))
+        return self.proj(att.transpose(1, 2).reshape(n, l, d))
+
+    def forward_readout(self, x, key_valid):
+        """The last slot's row alone, [N, d] (redm's `Block::forward_readout`): one query per head,
+        its scores a product summed over the head's channels, softmax over the valid slots."""
+        n, l, d = x.shape
+        hd = d // self.heads
+        wq, wk, wv = self.qkv.weight.split(d)
+        bq, bk, bv = self.qkv.bias.split(d)
+        q = F.linear(x[:, -1], wq, bq).view(n, 1, self.heads, hd)
+        k = F.linear(x, wk, bk).view(n, l, self.heads, hd)
+        v = F.linear(x, wv, bv).view(n, l, self.heads, hd)
+        scores = (k * q).sum(-1) / math.sqrt(hd)
+        p = scores.masked_fill(~key_valid[..., None], float("-inf")).softmax(1)
+        return self.proj((v * p[..., None]).sum(1).view(n, d))
 
 
 class FeedForward(nn.Module):
@@ -174,10 +186,14 @@ class Block(nn.Module):
         self.ln2 = nn.LayerNorm(d, eps=1e-5)
         self.mlp = FeedForward(d)
 
-    def forward(self, x, allowed, last_only=False):
-        """With `last_only` only the last slot queries and its row alone is returned, [N, 1, d]
-        (the encoder's final block: the same values as the full block's last row)."""
-        x = (x[:, -1:] if last_only else x) + self.attn(self.ln1(x), allowed, last_only)
+    def forward(self, x, allowed):
+        x = x + self.attn(self.ln1(x), allowed)
+        return x + self.mlp(self.ln2(x))
+
+    def forward_readout(self, x, key_valid):
+        """The last slot's output alone, [N, d]: the full block's last row for a third of the
+        query projections and a feed-forward on one token."""
+        x = x[:, -1] + self.attn.forward_readout(self.ln1(x), key_valid)
         return x + self.mlp(self.ln2(x))
 
 
@@ -215,13 +231,15 @@ class TransformerEncoder(ContextEncoder):
         n, k, _ = window.shape
         tokens = torch.cat([self.embed(self.scale(window)), self.readout.expand(n, 1, -1)], 1) + self.pos_emb
         key_valid = torch.cat([valid, valid.new_ones(n, 1)], 1)
-        causal = torch.ones(k + 1, k + 1, dtype=torch.bool, device=window.device).tril()
-        eye = torch.eye(k + 1, dtype=torch.bool, device=window.device)
-        allowed = ((causal[None] & key_valid[:, None, :]) | eye[None])[:, None]
         h = tokens
-        for i, block in enumerate(self.blocks):
-            h = block(h, allowed, last_only=i + 1 == len(self.blocks))
-        return torch.tanh(self.head(self.ln_f(h[:, -1])))
+        if len(self.blocks) > 1:
+            causal = torch.ones(k + 1, k + 1, dtype=torch.bool, device=window.device).tril()
+            eye = torch.eye(k + 1, dtype=torch.bool, device=window.device)
+            allowed = ((causal[None] & key_valid[:, None, :]) | eye[None])[:, None]
+            for block in self.blocks[:-1]:
+                h = block(h, allowed)
+        h = self.blocks[-1].forward_readout(h, key_valid) if len(self.blocks) else h[:, -1]
+        return torch.tanh(self.head(self.ln_f(h)))
 
 
 class GruEncoder(ContextEncoder):

@@ -109,22 +109,56 @@ impl Block {
         }
     }
 
-    /// Pre-LN block; `allowed` is the boolean attention mask [N, 1, L, L]. With `last_only` only
-    /// the last slot (the readout) queries, and the block returns its row alone, [N, 1, d]: the
-    /// encoder's final block needs no other output, and the feed-forward then runs on one token
-    /// instead of L (the same values as the full block's last row).
-    fn forward(&self, x: &Tensor, allowed: &Tensor, last_only: bool) -> Tensor {
+    /// Pre-LN block over every slot; `allowed` is the boolean attention mask [N, 1, L, L].
+    fn forward(&self, x: &Tensor, allowed: &Tensor) -> Tensor {
         // The batch size stays symbolic (-1) so a traced TorchScript export works for any batch.
         let (_, l, d) = x.size3().expect("[N, L, d]");
         let hd = d / self.heads;
         let qkv = self.qkv.forward(&self.ln1.forward(x)).view([-1, l, 3, self.heads, hd]).permute([2, 0, 3, 1, 4]);
-        let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
-        let (q, allowed, x, lq) = if last_only { (q.narrow(2, l - 1, 1), allowed.narrow(2, l - 1, 1), x.narrow(1, l - 1, 1), 1) } else { (q, allowed.shallow_clone(), x.shallow_clone(), l) };
-        let att = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(&allowed), 0.0, false, None, false);
-        let x = x + self.proj.forward(&att.transpose(1, 2).reshape([-1, lq, d]));
-        let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)).gelu("none"));
-        x + h
+        let att = Tensor::scaled_dot_product_attention(&qkv.get(0), &qkv.get(1), &qkv.get(2), Some(allowed), 0.0, false, None, false);
+        let x = x + self.proj.forward(&att.transpose(1, 2).reshape([-1, l, d]));
+        &x + self.feed_forward(&x)
     }
+
+    /// The block's output at the last slot (the readout) alone, [N, d]: the same values as the
+    /// last row of [`Block::forward`] with the mask of [`attention_mask`], for a third of the
+    /// query projections and a feed-forward on one token instead of L. The readout may attend to
+    /// every valid key (`key_valid` [N, L]), and one query per head needs no attention kernel:
+    /// its scores are a product summed over the head's channels, its output a weighted sum of
+    /// the values over the slots (on these sizes several times cheaper, backward included, than
+    /// the fused kernel, whose work is mostly set-up here).
+    fn forward_readout(&self, x: &Tensor, key_valid: &Tensor) -> Tensor {
+        let (_, l, d) = x.size3().expect("[N, L, d]");
+        let hd = d / self.heads;
+        let h = self.ln1.forward(x);
+        // qkv's output rows are [q | k | v].
+        let project = |t: &Tensor, i: i64| t.linear(&self.qkv.ws.narrow(0, i * d, d), self.qkv.bs.as_ref().map(|b| b.narrow(0, i * d, d)));
+        let q = project(&h.select(1, l - 1), 0).view([-1, 1, self.heads, hd]);
+        let k = project(&h, 1).view([-1, l, self.heads, hd]);
+        let v = project(&h, 2).view([-1, l, self.heads, hd]);
+        // Scores [N, L, heads], softmax over the slots.
+        let scores = (k * q).sum_dim_intlist(-1, false, Kind::Float) * (1.0 / (hd as f64).sqrt());
+        let p = scores.masked_fill(&key_valid.logical_not().unsqueeze(-1), f64::NEG_INFINITY).softmax(1, Kind::Float);
+        let att = (v * p.unsqueeze(-1)).sum_dim_intlist(1, false, Kind::Float).view([-1, d]);
+        let x = x.select(1, l - 1) + self.proj.forward(&att);
+        &x + self.feed_forward(&x)
+    }
+
+    fn feed_forward(&self, x: &Tensor) -> Tensor {
+        self.fc2.forward(&self.fc1.forward(&self.ln2.forward(x)).gelu("none"))
+    }
+}
+
+/// The boolean mask [N, 1, L, L] of a full block from the keys' validity [N, L]: causal (slot i
+/// sees slots j <= i, i.e. earlier transitions) and padding (no invalid keys). The diagonal stays
+/// allowed so padded query slots have a finite softmax; valid slots and the readout never attend
+/// to them. The readout's row (the last) is `key_valid` itself.
+fn attention_mask(key_valid: &Tensor) -> Tensor {
+    let (_, l) = key_valid.size2().expect("key_valid must be [N, L]");
+    let dev = key_valid.device();
+    let causal = Tensor::ones([l, l], (Kind::Bool, dev)).tril(0);
+    let eye = Tensor::eye(l, (Kind::Bool, dev));
+    causal.unsqueeze(0).logical_and(&key_valid.unsqueeze(1)).logical_or(&eye.unsqueeze(0)).unsqueeze(1)
 }
 
 /// Transformer encoder: transition embedding + learned positional embedding, a learned readout
@@ -153,26 +187,27 @@ impl TransformerEncoder {
     }
 
     pub fn forward(&self, window: &Tensor, valid: &Tensor) -> Tensor {
-        let (_, k, _) = window.size3().expect("window must be [N, K, f]");
         let embedded = self.embed.forward(window);
         // Broadcasting (not sizes read here) gives the batch dimension, so tracing keeps it symbolic.
         let readout = embedded.narrow(1, 0, 1).zeros_like() + &self.readout;
-        let tokens = Tensor::cat(&[embedded, readout], 1) + &self.pos_emb;
-        let l = k + 1;
-        let dev = window.device();
+        let mut h = Tensor::cat(&[embedded, readout], 1) + &self.pos_emb;
         let key_valid = Tensor::cat(&[valid.shallow_clone(), valid.narrow(1, 0, 1).ones_like()], 1);
-        // Causal (slot i sees slots j <= i, i.e. earlier transitions) and padding (no invalid keys).
-        // The diagonal stays allowed so padded query slots have a finite softmax; valid slots and
-        // the readout never attend to them.
-        let causal = Tensor::ones([l, l], (Kind::Bool, dev)).tril(0);
-        let eye = Tensor::eye(l, (Kind::Bool, dev));
-        let allowed = causal.unsqueeze(0).logical_and(&key_valid.unsqueeze(1)).logical_or(&eye.unsqueeze(0)).unsqueeze(1);
-        let mut h = tokens;
-        for (i, b) in self.blocks.iter().enumerate() {
-            h = b.forward(&h, &allowed, i + 1 == self.blocks.len());
+        // Every block but the last runs on all slots; the last computes the readout row alone.
+        let Some((last, full)) = self.blocks.split_last() else {
+            return self.readout_z(&h.select(1, -1));
+        };
+        if !full.is_empty() {
+            let allowed = attention_mask(&key_valid);
+            for b in full {
+                h = b.forward(&h, &allowed);
+            }
         }
-        // The last block returns the readout row alone; without blocks it is the last of the tokens.
-        self.head.forward(&self.ln_f.forward(&h.select(1, -1))).tanh()
+        self.readout_z(&last.forward_readout(&h, &key_valid))
+    }
+
+    /// z = tanh(head(ln_f(readout))) from the readout row [N, d].
+    fn readout_z(&self, readout: &Tensor) -> Tensor {
+        self.head.forward(&self.ln_f.forward(readout)).tanh()
     }
 }
 
@@ -283,19 +318,29 @@ mod tests {
             .collect()
     }
 
+    /// The readout-only block (its own attention arithmetic) against the full block's fused
+    /// attention kernel, with padded slots, in values and in gradients.
     #[test]
-    fn a_last_only_block_gives_the_full_blocks_last_row() {
+    fn the_readout_block_gives_the_full_blocks_last_row() {
         tch::manual_seed(3);
         let vs = nn::VarStore::new(Device::Cpu);
         let block = Block::new(vs.root() / "b", 8, 2);
-        let x = Tensor::randn([4, 6, 8], (Kind::Float, Device::Cpu));
-        let allowed = Tensor::rand([4, 1, 6, 6], (Kind::Float, Device::Cpu)).gt(0.4).logical_or(&Tensor::eye(6, (Kind::Bool, Device::Cpu)));
-        let full = block.forward(&x, &allowed, false);
-        let last = block.forward(&x, &allowed, true);
-        assert_eq!(last.size(), [4, 1, 8]);
-        assert!(bool::try_from(last.allclose(&full.narrow(1, 5, 1), 1e-6, 1e-6, false)).unwrap());
+        let x = Tensor::randn([4, 6, 8], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let key_valid = Tensor::from_slice(&[true, true, true, true, true, true, false, false, true, true, true, true, false, false, false, false, false, true, false, true, false, true, false, true]).view([4, 6]);
+        let full = block.forward(&x, &attention_mask(&key_valid));
+        let last = block.forward_readout(&x, &key_valid);
+        assert_eq!(last.size(), [4, 8]);
+        assert!(bool::try_from(last.allclose(&full.select(1, 5), 1e-6, 1e-6, false)).unwrap());
         // The other rows differ from it (the comparison can fail).
-        assert!(!bool::try_from(last.allclose(&full.narrow(1, 4, 1), 1e-3, 1e-3, false)).unwrap());
+        assert!(!bool::try_from(last.allclose(&full.select(1, 4), 1e-3, 1e-3, false)).unwrap());
+        let grads = |y: &Tensor| {
+            let g = Tensor::run_backward(&[(y * y).sum(Kind::Float)], &[&x], true, false);
+            g[0].shallow_clone()
+        };
+        assert!(bool::try_from(grads(&last).allclose(&grads(&full.select(1, 5)), 1e-5, 1e-6, false)).unwrap());
+        // Invalid slots get no gradient through the readout's attention.
+        let gx = grads(&last);
+        assert_eq!(f64::try_from(gx.get(2).narrow(0, 0, 5).abs().sum(Kind::Float)).unwrap(), 0.0);
     }
 
     #[test]
