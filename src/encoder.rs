@@ -121,12 +121,12 @@ impl Block {
     }
 
     /// The block's output at the last slot (the readout) alone, [N, d]: the same values as the
-    /// last row of [`Block::forward`] with the mask of [`attention_mask`], for a third of the
-    /// query projections and a feed-forward on one token instead of L. The readout may attend to
-    /// every valid key (`key_valid` [N, L]), and one query per head needs no attention kernel:
-    /// its scores are a product summed over the head's channels, its output a weighted sum of
-    /// the values over the slots (on these sizes several times cheaper, backward included, than
-    /// the fused kernel, whose work is mostly set-up here).
+    /// last row of [`Block::forward`] with the mask of [`attention_mask`], for the q projection
+    /// and the feed-forward of one token instead of L. The readout may attend to every valid key
+    /// (`key_valid` [N, L]), and one query per head needs no attention kernel: its scores are a
+    /// product summed over the head's channels, its output a weighted sum of the values over the
+    /// slots (at one query over K + 1 keys the fused kernel's time is mostly set-up; the encoder
+    /// is ~20 % faster this way, `results/bench.md`, session 38).
     fn forward_readout(&self, x: &Tensor, key_valid: &Tensor) -> Tensor {
         let (_, l, d) = x.size3().expect("[N, L, d]");
         let hd = d / self.heads;
