@@ -17,16 +17,16 @@ def rank(v):
     for k,i in enumerate(s): out[i]=k
     return out
 def spearman(a,b):
-    ra, rb = rank(a), rank(b); n=len(a)
+    ra, rb = rank(a), rank(b)
     ma, mb = st.mean(ra), st.mean(rb)
     num = sum((x-ma)*(y-mb) for x,y in zip(ra,rb)); den = (sum((x-ma)**2 for x in ra)*sum((y-mb)**2 for y in rb))**0.5
     return num/den if den else 0
 print("| set | horizon | score | real return of the pick, mean | median | Spearman(score, real) |\n|---|---|---|---|---|---|")
 for key in sorted(score):
     for j, stat in enumerate(['mean', 'min']):
-        picks, rhos, its = [], [], []
+        picks, rhos = [], []
         for r in runs:
             s = [score[key][(r, k)][j] for k in range(1, len(real[r]) + 1)]
             k = max(range(len(s)), key=lambda i: (s[i], i))
-            picks.append(real[r][k]); its.append(k + 1); rhos.append(spearman(s, real[r]))
+            picks.append(real[r][k]); rhos.append(spearman(s, real[r]))
         print(f"| {key[0]} | {key[1]} | {stat} | {st.mean(picks):.1f} | {st.median(picks):.1f} | {st.mean(rhos):+.2f} |")
