@@ -37,6 +37,8 @@ pub struct ExperimentArgs {
     pub sizes: Option<Vec<usize>>,
     pub kinds: Option<Vec<crate::collect::Kind>>,
     pub algos: Option<Vec<crate::offline::OfflineAlgo>>,
+    /// zero-data / ablation: training runs at once ([`train_runs`]).
+    pub jobs: usize,
 }
 
 impl ExperimentArgs {
@@ -328,6 +330,93 @@ fn task_config(task: Task, overrides: &[Override], args: &ExperimentArgs, seed: 
     args.task_base(task, &ov)
 }
 
+/// One training run of an experiment: what it is called, its config and its directory.
+struct TrainJob {
+    label: String,
+    cfg: Config,
+    dir: std::path::PathBuf,
+}
+
+/// A finished run of [`train_runs`]: its final policy and candidates, and its wall time.
+struct FinishedRun {
+    sac: sac::Sac,
+    models: Vec<GaussianEnsemble>,
+    seconds: f64,
+}
+
+/// Trains every job as its own `redm train --config DIR/config.toml --run-dir DIR` process,
+/// `parallel` at a time (each with its config's `run.threads`; the output goes to
+/// `DIR/train.log`), then loads each run's final policy and candidate set. A process per run
+/// keeps each run exactly what `redm train` with its config gives alone, whatever runs beside
+/// it: LibTorch's random generator and thread pool belong to the process.
+fn train_runs(jobs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<FinishedRun>> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let exe = std::env::current_exe().context("locating the redm executable")?;
+    for j in jobs {
+        std::fs::create_dir_all(&j.dir).with_context(|| format!("creating {}", j.dir.display()))?;
+        std::fs::write(j.dir.join("config.toml"), j.cfg.to_toml()?)?;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = jobs.iter().map(|j| if j.cfg.run.threads == 0 { cores } else { j.cfg.run.threads }).max().unwrap_or(1);
+    if parallel > 1 && parallel * threads > cores {
+        eprintln!("warning: --jobs {parallel} x {threads} LibTorch threads on {cores} cores; `--threads {}` avoids oversubscribing them", (cores / parallel).max(1));
+    }
+    let bar = run::progress(jobs.len() as u64, "training runs");
+    let next = AtomicUsize::new(0);
+    let seconds: Vec<std::sync::Mutex<Option<Result<f64>>>> = jobs.iter().map(|_| Default::default()).collect();
+    std::thread::scope(|s| {
+        for _ in 0..parallel.min(jobs.len()) {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(job) = jobs.get(i) else { break };
+                    let t0 = Instant::now();
+                    let done = train_child(&exe, job).map(|()| t0.elapsed().as_secs_f64());
+                    if let Ok(t) = &done {
+                        bar.suspend(|| eprintln!("{}: trained in {t:.0} s ({})", job.label, job.dir.display()));
+                    }
+                    *seconds[i].lock().expect("no worker panicked") = Some(done);
+                    bar.inc(1);
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    jobs.iter()
+        .zip(seconds)
+        .map(|(job, t)| {
+            let seconds = t.into_inner().expect("no worker panicked").expect("every job ran")?;
+            let sac = rehearsal::load_policy(&job.cfg, &job.dir, device)?;
+            let models = rehearsal::load_candidates(&job.dir, &job.cfg, rehearsal::CandidateSet::Generated, device)?;
+            Ok(FinishedRun { sac, models, seconds })
+        })
+        .collect()
+}
+
+/// `redm train` of one job in a child process; on failure the error names the job and ends with
+/// the last lines of its log.
+fn train_child(exe: &Path, job: &TrainJob) -> Result<()> {
+    let log_path = job.dir.join("train.log");
+    let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let status = std::process::Command::new(exe)
+        .arg("train")
+        .arg("--config")
+        .arg(job.dir.join("config.toml"))
+        .arg("--run-dir")
+        .arg(&job.dir)
+        .arg("--quiet")
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .status()
+        .with_context(|| format!("{}: starting {}", job.label, exe.display()))?;
+    if !status.success() {
+        let text = std::fs::read_to_string(&log_path).unwrap_or_default();
+        let tail: Vec<&str> = text.lines().rev().take(20).collect();
+        bail!("{}: `redm train` failed ({status}); the end of {}:\n{}", job.label, log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
+    }
+    Ok(())
+}
+
 fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episodes: usize, seed: u64, device: Device) -> Result<EvalResult> {
     let mut env = GymEnv::for_task(task, Some(param))?;
     evaluate(&mut env, &mut ContextActor::new(sac, task, device), episodes, seed)
@@ -339,13 +428,16 @@ fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episod
 /// anything ReDM does, and five of them cost ~25 min per zero-data table on 2 cores.
 fn expert_return(spec: &OnlineSpec, config: &Config, exp: &RunDir) -> Result<f64> {
     let param = spec.param.unwrap_or(spec.task.param().default);
-    let key = json!({"sac": config.sac, "task": spec.task.name(), "param": param, "steps": spec.total_steps, "episodes": spec.eval_episodes, "seed": spec.seed, "redm": env!("CARGO_PKG_VERSION")});
+    // "seeded": trained from seed_everything(seed), as `redm experiment sac-online` trains; experts
+    // cached before were trained from whatever state the experiment's runs left the generators in.
+    let key = json!({"sac": config.sac, "task": spec.task.name(), "param": param, "steps": spec.total_steps, "episodes": spec.eval_episodes, "seed": spec.seed, "seeded": true, "redm": env!("CARGO_PKG_VERSION")});
     let (file, cached) = run::cache_entry(&config.run.runs_dir, spec.task.name(), "expert", &format!("{param}_s{}_", spec.seed), &key);
     if let Some(r) = cached.context("delete it to retrain")?.and_then(|c| c["final_eval_mean"].as_f64()) {
         eprintln!("expert {} {param}: {r:.1} from {}", spec.task, file.display());
         return Ok(r);
     }
     let edir = exp.child(&format!("{}/expert_{param}", spec.task.name()))?;
+    run::seed_everything(spec.seed);
     let report = sac::train_online(spec, &config.sac, &edir)?.1;
     let dir = file.parent().expect("a cache entry has a folder");
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -393,8 +485,17 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     let mut csv = String::from("task,param,redm_mean,redm_std,random_mean,random_std,expert,relative,beats_random_2se,seeds_above_random,seeds,redm_per_seed\n");
     let mut md = String::from("| task | parameter | ReDM | random | expert (SAC online) | relative score | ReDM > random + 2 SE | seeds above random | ReDM per seed |\n|---|---|---|---|---|---|---|---|---|\n");
     let (mut fig1, mut fig2, mut fig11) = (vec![], vec![], vec![]);
-    let mut runs_md = String::from("| task | seed | training wall time (s) | peak RSS so far (MiB) |\n|---|---|---|---|\n");
+    let mut runs_md = String::from("| task | seed | training wall time (s) | peak RSS (MiB) |\n|---|---|---|---|\n");
     let start = Instant::now();
+    let mut jobs = Vec::new();
+    for &task in &tasks {
+        for &seed in &args.seeds {
+            let label = format!("zero-data {task} seed {seed}");
+            jobs.push(TrainJob { label, cfg: task_config(task, overrides, args, seed)?, dir: exp.path.join(task.name()).join(format!("seed_{seed}")) });
+        }
+    }
+    let mut finished = train_runs(&jobs, args.jobs, device)?.into_iter().zip(&jobs);
+    let training_wall = start.elapsed().as_secs_f64();
     for &task in &tasks {
         let p = task.param();
         let episodes = if args.quick { 1 } else { config.eval.episodes };
@@ -402,19 +503,15 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         let mut redm: Vec<Vec<f64>> = vec![vec![]; p.paper_values.len()];
         let (mut err, mut err_rand, mut curves) = (vec![], vec![], vec![]);
         for &seed in &args.seeds {
-            let cfg = task_config(task, overrides, args, seed)?;
-            run::seed_everything(seed);
-            let dir = exp.child(&format!("{}/seed_{seed}", task.name()))?;
-            std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
-            let run_start = Instant::now();
-            let trained = rehearsal::train(&cfg, dir, false, device)?;
-            runs_md += &format!("| {task} | {seed} | {:.0} | {:.0} |\n", run_start.elapsed().as_secs_f64(), run::peak_rss_mib().unwrap_or(f64::NAN));
+            let (run, job) = finished.next().expect("one run per task and seed");
+            let peak = iteration_series(&job.dir, "peak_rss_mib")?.last().copied().unwrap_or(f64::NAN);
+            runs_md += &format!("| {task} | {seed} | {:.0} | {peak:.0} |\n", run.seconds);
             for (i, &param) in p.paper_values.iter().enumerate() {
-                redm[i].push(eval_context_policy(&trained.sac, task, param, episodes, seed + 20_000, device)?.mean);
+                redm[i].push(eval_context_policy(&run.sac, task, param, episodes, seed + 20_000, device)?.mean);
             }
-            err.push(iteration_series(&trained.run.path, "min_model_error")?);
-            err_rand.push(iteration_series(&trained.run.path, "min_model_error_random")?);
-            curves.push(iteration_series(&trained.run.path, "real_return_mean")?);
+            err.push(iteration_series(&job.dir, "min_model_error")?);
+            err_rand.push(iteration_series(&job.dir, "min_model_error_random")?);
+            curves.push(iteration_series(&job.dir, "real_return_mean")?);
             eprintln!("zero-data {task} seed {seed}: returns {:?} ({:.0} s so far)", redm.iter().map(|v| v.last().copied().unwrap_or(f64::NAN)).collect::<Vec<_>>(), start.elapsed().as_secs_f64());
         }
         let x: Vec<usize> = (1..=err.first().map(|e| e.len()).unwrap_or(0)).collect();
@@ -449,12 +546,14 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     }
     let wall = start.elapsed().as_secs_f64();
     md = format!(
-        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nPeak RSS is the experiment process's high-water mark after each run (Linux VmHWM).\n\n{runs_md}",
+        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nEach run is a `redm train` process, {} at a time; all {} took {training_wall:.0} s. Peak RSS is each run's high-water mark (Linux VmHWM, `peak_rss_mib` of its `iteration.csv`).\n\n{runs_md}",
         args.seeds,
         args.config_source("`configs/<task>.toml`"),
         if args.quick { " (quick settings)" } else { "" },
         if args.quick { 1 } else { config.eval.episodes },
-        args.seeds[0]
+        args.seeds[0],
+        args.jobs,
+        jobs.len()
     );
     std::fs::write(exp.path.join("zero_data.csv"), &csv)?;
     write_summary(&exp.path, &md)?;
@@ -478,9 +577,9 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
     let steps = 100i64;
     let mut md = format!("| variant | real return (gravity 1.0) | policy return in its candidates ({steps} steps) | real return ({steps} steps) |\n|---|---|---|---|\n");
     let mut fig6 = vec![];
-    for v in variants {
-        let name = serde_json::to_value(v)?.as_str().unwrap_or("?").to_string();
-        let (mut finals, mut in_models, mut real_short) = (vec![], vec![], vec![]);
+    let names = variants.iter().map(|v| Ok(serde_json::to_value(v)?.as_str().unwrap_or("?").to_string())).collect::<Result<Vec<_>>>()?;
+    let mut jobs = Vec::new();
+    for name in &names {
         for &seed in &args.seeds {
             let mut ov = overrides.to_vec();
             ov.push(Override::flag("ablation", "redm.ablation", name.as_str()));
@@ -488,11 +587,15 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
                 // Figure 6 looks at the first 10 candidates.
                 ov.insert(0, Override::set("redm.e_total=10"));
             }
-            let cfg = task_config(task, &ov, args, seed)?;
-            run::seed_everything(seed);
-            let dir = exp.child(&format!("{name}/seed_{seed}"))?;
-            let trained = rehearsal::train(&cfg, dir, false, device)?;
-            let episodes = cfg.eval.episodes;
+            jobs.push(TrainJob { label: format!("ablation {name} seed {seed}"), cfg: task_config(task, &ov, args, seed)?, dir: exp.path.join(name).join(format!("seed_{seed}")) });
+        }
+    }
+    let mut finished = train_runs(&jobs, args.jobs, device)?.into_iter().zip(&jobs);
+    for name in names {
+        let (mut finals, mut in_models, mut real_short) = (vec![], vec![], vec![]);
+        for &seed in &args.seeds {
+            let (trained, job) = finished.next().expect("one run per variant and seed");
+            let episodes = job.cfg.eval.episodes;
             finals.push(eval_context_policy(&trained.sac, task, 1.0, episodes, seed + 20_000, device)?.mean);
             // Same real initial states for the candidates and the real env.
             let mut env = GymEnv::for_task(task, Some(1.0))?;
@@ -515,6 +618,8 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
             }
             let starts = Tensor::from_slice(&starts).view([-1, task.obs_dim() as i64]).to_device(device);
             let stacked = crate::dynamics::GaussianEnsemble::stack(&trained.models.iter().collect::<Vec<_>>())?;
+            // The model rollouts sample; their draws depend on the seed alone.
+            tch::manual_seed(seed as i64 + 40_000);
             let r = rehearsal::returns_in_models(&stacked, &trained.sac, task, &starts, steps);
             let real_mean = real.iter().sum::<f64>() / real.len() as f64;
             if seed == args.seeds[0] {

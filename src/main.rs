@@ -63,6 +63,9 @@ enum Command {
         /// Continue a killed run from its last checkpoint.
         #[arg(long, value_name = "RUN_DIR")]
         resume: Option<PathBuf>,
+        /// Write the run into this directory instead of a new `<runs_dir>/<task>/<algo>/<time>_s<seed>/`.
+        #[arg(long, value_name = "DIR", conflicts_with = "resume")]
+        run_dir: Option<PathBuf>,
         /// Offline data (D4RL HDF5 file or Minari dataset): trains ReDM-o or a baseline (offline.dataset).
         #[arg(long, value_name = "FILE")]
         dataset: Option<String>,
@@ -145,6 +148,10 @@ enum Command {
         /// limited-data / mismatch: only these algorithms (redm-o, maple, mopo, td3bc).
         #[arg(long, value_name = "ALGO,...")]
         algos: Option<String>,
+        /// zero-data / ablation: train this many runs at once, each a `redm train` process with
+        /// `--threads` LibTorch threads (on 2 cores: `--jobs 2 --threads 1`).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+        jobs: u64,
     },
     /// List the tasks, their spaces and their parameters.
     Envs,
@@ -254,6 +261,15 @@ fn overrides(common: &Common, task: Option<&TaskArgs>) -> Vec<Override> {
         }
     }
     o
+}
+
+/// The directory a new training run writes: `--run-dir` when given, else a fresh
+/// `<runs_dir>/<task>/<algo>/<time>_s<seed>/`.
+fn new_run_dir(config: &Config, algo: &str, run_dir: Option<PathBuf>) -> Result<RunDir> {
+    match run_dir {
+        Some(path) => RunDir::at(path, config, algo),
+        None => RunDir::create(config, algo),
+    }
 }
 
 /// Both candidate sets of a run as TorchScript (`export/models`, `export/random_models`).
@@ -412,22 +428,22 @@ fn real_main(cli: Cli) -> Result<()> {
             let dir = RunDir::create(&config, &format!("bench-{}", name.replace('_', "-")))?;
             redm::bench::report(&dir, name, &rows)
         }
-        Command::Train { resume, .. } if !config.offline.dataset.is_empty() && config.offline.algo == OfflineAlgo::Td3bc => {
+        Command::Train { resume, run_dir, .. } if !config.offline.dataset.is_empty() && config.offline.algo == OfflineAlgo::Td3bc => {
             if resume.is_some() {
                 bail!("--resume: a TD3+BC run has no per-epoch checkpoint to resume from; train it again");
             }
             run::seed_everything(config.run.seed);
-            let dir = RunDir::create(&config, "td3bc")?;
+            let dir = new_run_dir(&config, "td3bc", run_dir)?;
             let (_, report) = redm::offline::train_td3bc(&config, &dir, device)?;
             write_json(&dir.path.join("report.json"), &serde_json::to_value(&report)?)?;
             println!("td3bc on {}: final real return {:.1} after {:.0} s; run directory {} (no TorchScript export for TD3+BC: `redm eval --policy` the directory)", config.offline.dataset, report.final_eval_mean, report.wall_s, dir.path.display());
             Ok(())
         }
-        Command::Train { resume, .. } if !config.offline.dataset.is_empty() => {
+        Command::Train { resume, run_dir, .. } if !config.offline.dataset.is_empty() => {
             run::seed_everything(config.run.seed);
             let (dir, resuming) = match resume {
                 Some(d) => (RunDir { path: d }, true),
-                None => (RunDir::create(&config, config.offline.algo.name())?, false),
+                None => (new_run_dir(&config, config.offline.algo.name(), run_dir)?, false),
             };
             let t0 = std::time::Instant::now();
             let mut res = redm::offline::train(&config, dir, resuming, device)?;
@@ -436,11 +452,11 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("{} on {}: final real return {last:.1} after {:.0} s ({} dynamics models); run directory {}", config.offline.algo.name(), config.offline.dataset, t0.elapsed().as_secs_f64(), res.candidates.iter().map(|m| m.members).sum::<i64>(), res.run.path.display());
             Ok(())
         }
-        Command::Train { resume, .. } => {
+        Command::Train { resume, run_dir, .. } => {
             run::seed_everything(config.run.seed);
             let (dir, resuming) = match resume {
                 Some(d) => (RunDir { path: d }, true),
-                None => (RunDir::create(&config, if config.redm.ablation == redm::rehearsal::Ablation::None { "redm".to_string() } else { format!("redm-{}", serde_json::to_value(config.redm.ablation)?.as_str().unwrap_or("ablation")) }.as_str())?, false),
+                None => (new_run_dir(&config, if config.redm.ablation == redm::rehearsal::Ablation::None { "redm".to_string() } else { format!("redm-{}", serde_json::to_value(config.redm.ablation)?.as_str().unwrap_or("ablation")) }.as_str(), run_dir)?, false),
             };
             let t0 = std::time::Instant::now();
             let mut trained = redm::rehearsal::train(&config, dir, resuming, device)?;
@@ -455,8 +471,7 @@ fn real_main(cli: Cli) -> Result<()> {
             if run_dir.join("checkpoints").join("td3bc.safetensors").exists() {
                 bail!("{}: a TD3+BC run; only SAC policies (ReDM, ReDM-o, MAPLE, MOPO) have a TorchScript export", run_dir.display());
             }
-            let mut sac = redm::rehearsal::new_policy(&cfg, device)?;
-            sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
+            let mut sac = redm::rehearsal::load_policy(&cfg, &run_dir, device)?;
             let out = run_dir.join("export");
             redm::export::export_policy(&mut sac, cfg.run.task, &out)?;
             export_candidates(&run_dir, &cfg, device)?;
@@ -469,8 +484,7 @@ fn real_main(cli: Cli) -> Result<()> {
                 bail!("{}: the run trained {trained}, not {}", run_dir.display(), config.run.task);
             }
             run::seed_everything(config.run.seed);
-            let mut sac = redm::rehearsal::new_policy(&config, device)?;
-            sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
+            let mut sac = redm::rehearsal::load_policy(&config, &run_dir, device)?;
             let models = if config.finetune.model_rollouts_per_episode > 0 {
                 let set = redm::rehearsal::load_candidates(&run_dir, &config, redm::rehearsal::CandidateSet::Generated, device)?;
                 Some(redm::rehearsal::rehearsal_set(&set, &config.redm)?)
@@ -514,7 +528,7 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("run directory {}", c.run.path.display());
             Ok(())
         }
-        Command::Experiment { name, seeds, steps, eval_every, quick, from, sizes, kinds, algos, .. } => {
+        Command::Experiment { name, seeds, steps, eval_every, quick, from, sizes, kinds, algos, jobs, .. } => {
             let seeds = list("--seeds", Some(&seeds))?.unwrap_or_default();
             // With --config the experiment runs that file's task (or --task's) with it.
             let args = redm::experiments::ExperimentArgs {
@@ -528,6 +542,7 @@ fn real_main(cli: Cli) -> Result<()> {
                 sizes: list("--sizes", sizes.as_ref())?,
                 kinds: list("--kinds", kinds.as_ref())?,
                 algos: list("--algos", algos.as_ref())?,
+                jobs: jobs as usize,
             };
             redm::experiments::run(&name, &config, &ov, &args, device)
         }

@@ -1120,6 +1120,14 @@ pub fn new_policy(config: &Config, device: Device) -> Result<Sac> {
     Sac::new(task.obs_dim() as i64, task.act_dim() as i64, task.action_bound(), &config.sac, (!plain).then_some(&config.encoder), device)
 }
 
+/// The final policy of a finished run directory (`checkpoints/policy.safetensors`), built by
+/// [`new_policy`] from the run's config.
+pub fn load_policy(config: &Config, run_dir: &Path, device: Device) -> Result<Sac> {
+    let mut sac = new_policy(config, device)?;
+    sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
+    Ok(sac)
+}
+
 /// Algorithm 4. `resume`: continue the run in that directory from its last checkpoint.
 pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Result<Trained> {
     let task = config.run.task;

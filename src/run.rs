@@ -133,6 +133,19 @@ impl RunDir {
             }
             path = parent.join(format!("{base}-{i}"));
         }
+        RunDir::init(path, config, algo)
+    }
+
+    /// `path` itself as a new run directory (`redm train --run-dir`), laid out as
+    /// [`RunDir::create`]'s; refused where `checkpoints/` already holds a run's files.
+    pub fn at(path: PathBuf, config: &Config, algo: &str) -> Result<RunDir> {
+        if std::fs::read_dir(path.join("checkpoints")).is_ok_and(|mut d| d.next().is_some()) {
+            bail!("{}: already holds a run (files in checkpoints/); `redm train --resume {}` continues it, or choose another --run-dir", path.display(), path.display());
+        }
+        RunDir::init(path, config, algo)
+    }
+
+    fn init(path: PathBuf, config: &Config, algo: &str) -> Result<RunDir> {
         for sub in ["checkpoints", "export", "plots"] {
             std::fs::create_dir_all(path.join(sub)).with_context(|| format!("creating {}", path.join(sub).display()))?;
         }

@@ -324,6 +324,31 @@ fn quick_zero_data_experiment_writes_table_and_figures() {
     assert_eq!(expert_col(&csv), expert_col(&std::fs::read_to_string(second.join("zero_data.csv")).unwrap()));
 }
 
+/// `--jobs 2` trains the seeds' runs side by side as separate `redm train` processes: the table
+/// is the one `--jobs 1` writes, and every run directory is a complete `redm train` run.
+#[test]
+fn zero_data_runs_side_by_side_give_the_table_of_one_at_a_time() {
+    let d = tempfile::tempdir().unwrap();
+    let table = |jobs: &str| {
+        let before: Vec<_> = std::fs::read_dir(d.path().join("runs/inverted-pendulum/experiment-zero-data")).map(|r| r.map(|e| e.unwrap().path()).collect()).unwrap_or_default();
+        let o = redm(&["experiment", "zero-data", "--task", "inverted-pendulum", "--quick", "--quiet", "--seeds", "0,1", "--threads", "1", "--jobs", jobs], d.path());
+        assert!(o.status.success(), "{}", text(&o));
+        let exp = std::fs::read_dir(d.path().join("runs/inverted-pendulum/experiment-zero-data")).unwrap().map(|e| e.unwrap().path()).find(|p| !before.contains(p)).unwrap();
+        (std::fs::read_to_string(exp.join("zero_data.csv")).unwrap(), exp)
+    };
+    let (one, _) = table("1");
+    let (two, exp) = table("2");
+    assert_eq!(one, two);
+    assert!(one.lines().skip(1).all(|l| l.split(',').nth(10) == Some("0;1")), "{one}");
+    let run = exp.join("inverted-pendulum/seed_1");
+    for f in ["train.log", "run.json", "iteration.csv", "checkpoints/policy.safetensors", "export/policy.pt"] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    // A directory that holds a run is not overwritten.
+    let o = redm(&["train", "--task", "inverted-pendulum", "--run-dir", run.to_str().unwrap(), "--quiet"], d.path());
+    assert!(!o.status.success() && text(&o).contains("already holds a run"), "{}", text(&o));
+}
+
 /// `final_policy = best-in-candidates` ends the run with the snapshot that scores best on the final
 /// candidate set, in the checkpoint and in the export.
 #[test]
