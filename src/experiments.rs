@@ -348,9 +348,10 @@ struct FinishedRun {
 /// `parallel` at a time (each with its config's `run.threads`; the output goes to
 /// `DIR/train.log`), then loads each run's final policy and candidate set. A process per run
 /// keeps each run exactly what `redm train` with its config gives alone, whatever runs beside
-/// it: LibTorch's random generator and thread pool belong to the process.
+/// it: LibTorch's random generator and thread pool belong to the process. After a failed run no
+/// new one starts; the error names the first that failed (finished runs stay on disk).
 fn train_runs(jobs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<FinishedRun>> {
-    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let exe = std::env::current_exe().context("locating the redm executable")?;
     for j in jobs {
         std::fs::create_dir_all(&j.dir).with_context(|| format!("creating {}", j.dir.display()))?;
@@ -362,18 +363,19 @@ fn train_runs(jobs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<
         eprintln!("warning: --jobs {parallel} x {threads} LibTorch threads on {cores} cores; `--threads {}` avoids oversubscribing them", (cores / parallel).max(1));
     }
     let bar = run::progress(jobs.len() as u64, "training runs");
-    let next = AtomicUsize::new(0);
+    let (next, failed) = (AtomicUsize::new(0), AtomicBool::new(false));
     let seconds: Vec<std::sync::Mutex<Option<Result<f64>>>> = jobs.iter().map(|_| Default::default()).collect();
     std::thread::scope(|s| {
         for _ in 0..parallel.min(jobs.len()) {
             s.spawn(|| {
-                loop {
+                while !failed.load(Ordering::SeqCst) {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
                     let t0 = Instant::now();
                     let done = train_child(&exe, job).map(|()| t0.elapsed().as_secs_f64());
-                    if let Ok(t) = &done {
-                        bar.suspend(|| eprintln!("{}: trained in {t:.0} s ({})", job.label, job.dir.display()));
+                    match &done {
+                        Ok(t) => bar.suspend(|| eprintln!("{}: trained in {t:.0} s ({})", job.label, job.dir.display())),
+                        Err(_) => failed.store(true, Ordering::SeqCst),
                     }
                     *seconds[i].lock().expect("no worker panicked") = Some(done);
                     bar.inc(1);
@@ -382,10 +384,14 @@ fn train_runs(jobs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<
         }
     });
     bar.finish_and_clear();
+    let seconds: Vec<Option<Result<f64>>> = seconds.into_iter().map(|t| t.into_inner().expect("no worker panicked")).collect();
+    if let Some(Some(Err(e))) = seconds.iter().find(|t| matches!(t, Some(Err(_)))) {
+        bail!("{e:#}");
+    }
     jobs.iter()
         .zip(seconds)
         .map(|(job, t)| {
-            let seconds = t.into_inner().expect("no worker panicked").expect("every job ran")?;
+            let seconds = t.expect("no run failed, so every run ran")?;
             let sac = rehearsal::load_policy(&job.cfg, &job.dir, device)?;
             let models = rehearsal::load_candidates(&job.dir, &job.cfg, rehearsal::CandidateSet::Generated, device)?;
             Ok(FinishedRun { sac, models, seconds })

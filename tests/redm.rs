@@ -347,6 +347,16 @@ fn zero_data_runs_side_by_side_give_the_table_of_one_at_a_time() {
     // A directory that holds a run is not overwritten.
     let o = redm(&["train", "--task", "inverted-pendulum", "--run-dir", run.to_str().unwrap(), "--quiet"], d.path());
     assert!(!o.status.success() && text(&o).contains("already holds a run"), "{}", text(&o));
+    // A run that fails names itself and shows the end of its log: here the runs cannot start
+    // Python (the experiment itself needs it only after training).
+    let o = Command::new(env!("CARGO_BIN_EXE_redm"))
+        .args(["experiment", "zero-data", "--task", "inverted-pendulum", "--quick", "--quiet", "--seeds", "0,1", "--jobs", "2"])
+        .current_dir(d.path())
+        .env("PYTHONHOME", "/nonexistent")
+        .output()
+        .unwrap();
+    assert!(!o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("zero-data inverted-pendulum seed ") && text(&o).contains("train.log"), "{}", text(&o));
 }
 
 /// `final_policy = best-in-candidates` ends the run with the snapshot that scores best on the final
