@@ -13,7 +13,7 @@ use crate::tasks::Task;
 use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use serde_json::json;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
@@ -334,7 +334,7 @@ fn task_config(task: Task, overrides: &[Override], args: &ExperimentArgs, seed: 
 struct TrainJob {
     label: String,
     cfg: Config,
-    dir: std::path::PathBuf,
+    dir: PathBuf,
 }
 
 /// A finished run of [`train_runs`]: its final policy and candidates, and its wall time.
@@ -344,25 +344,44 @@ struct FinishedRun {
     seconds: f64,
 }
 
-/// Trains every job as its own `redm train --config DIR/config.toml --run-dir DIR` process,
-/// `parallel` at a time (each with its config's `run.threads`; the output goes to
-/// `DIR/train.log`), then loads each run's final policy and candidate set. A process per run
-/// keeps each run exactly what `redm train` with its config gives alone, whatever runs beside
-/// it: LibTorch's random generator and thread pool belong to the process. After a failed run no
-/// new one starts; the error names the first that failed (finished runs stay on disk).
-fn train_runs(jobs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<FinishedRun>> {
+/// One child process of an experiment: what it is called, its directory (its config is
+/// `DIR/config.toml`, its output goes to `DIR/train.log`) and the `redm` arguments it runs.
+struct Job {
+    label: String,
+    dir: PathBuf,
+    args: Vec<String>,
+}
+
+impl Job {
+    fn new(label: &str, cfg: &Config, dir: &Path, command: &[&str]) -> Result<Job> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("config.toml"), cfg.to_toml()?)?;
+        let path = |p: PathBuf| p.to_string_lossy().into_owned();
+        let mut args: Vec<String> = command.iter().map(|a| a.to_string()).collect();
+        args.extend(["--config".into(), path(dir.join("config.toml")), "--run-dir".into(), path(dir.to_path_buf()), "--quiet".into()]);
+        Ok(Job { label: label.into(), dir: dir.to_path_buf(), args })
+    }
+
+    /// `redm train` of a run.
+    fn train(run: &TrainJob) -> Result<Job> {
+        Job::new(&run.label, &run.cfg, &run.dir, &["train"])
+    }
+}
+
+/// Runs every job as its own `redm` process, `parallel` at a time (each with its config's
+/// `run.threads`), and returns each one's wall time. A process per job keeps each run exactly
+/// what `redm train` with its config gives alone, whatever runs beside it: LibTorch's random
+/// generator and thread pool belong to the process. After a failed job no new one starts; the
+/// error names the first that failed (finished runs stay on disk).
+fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<Vec<f64>> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let exe = std::env::current_exe().context("locating the redm executable")?;
-    for j in jobs {
-        std::fs::create_dir_all(&j.dir).with_context(|| format!("creating {}", j.dir.display()))?;
-        std::fs::write(j.dir.join("config.toml"), j.cfg.to_toml()?)?;
-    }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = jobs.iter().map(|j| if j.cfg.run.threads == 0 { cores } else { j.cfg.run.threads }).max().unwrap_or(1);
+    let threads = if threads == 0 { cores } else { threads };
     if parallel > 1 && parallel * threads > cores {
         eprintln!("warning: --jobs {parallel} x {threads} LibTorch threads on {cores} cores; `--threads {}` avoids oversubscribing them", (cores / parallel).max(1));
     }
-    let bar = run::progress(jobs.len() as u64, "training runs");
+    let bar = run::progress(jobs.len() as u64, "runs");
     let (next, failed) = (AtomicUsize::new(0), AtomicBool::new(false));
     let seconds: Vec<std::sync::Mutex<Option<Result<f64>>>> = jobs.iter().map(|_| Default::default()).collect();
     std::thread::scope(|s| {
@@ -372,9 +391,9 @@ fn train_runs(jobs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
                     let t0 = Instant::now();
-                    let done = train_child(&exe, job).map(|()| t0.elapsed().as_secs_f64());
+                    let done = run_child(&exe, job).map(|()| t0.elapsed().as_secs_f64());
                     match &done {
-                        Ok(t) => bar.suspend(|| eprintln!("{}: trained in {t:.0} s ({})", job.label, job.dir.display())),
+                        Ok(t) => bar.suspend(|| eprintln!("{}: done in {t:.0} s ({})", job.label, job.dir.display())),
                         Err(_) => failed.store(true, Ordering::SeqCst),
                     }
                     *seconds[i].lock().expect("no worker panicked") = Some(done);
@@ -388,29 +407,16 @@ fn train_runs(jobs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<
     if let Some(Some(Err(e))) = seconds.iter().find(|t| matches!(t, Some(Err(_)))) {
         bail!("{e:#}");
     }
-    jobs.iter()
-        .zip(seconds)
-        .map(|(job, t)| {
-            let seconds = t.expect("no run failed, so every run ran")?;
-            let sac = rehearsal::load_policy(&job.cfg, &job.dir, device)?;
-            let models = rehearsal::load_candidates(&job.dir, &job.cfg, rehearsal::CandidateSet::Generated, device)?;
-            Ok(FinishedRun { sac, models, seconds })
-        })
-        .collect()
+    seconds.into_iter().map(|t| t.expect("no job failed, so every job ran")).collect()
 }
 
-/// `redm train` of one job in a child process; on failure the error names the job and ends with
-/// the last lines of its log.
-fn train_child(exe: &Path, job: &TrainJob) -> Result<()> {
+/// One job in a child process; on failure the error names the job and ends with the last lines
+/// of its log.
+fn run_child(exe: &Path, job: &Job) -> Result<()> {
     let log_path = job.dir.join("train.log");
     let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
     let status = std::process::Command::new(exe)
-        .arg("train")
-        .arg("--config")
-        .arg(job.dir.join("config.toml"))
-        .arg("--run-dir")
-        .arg(&job.dir)
-        .arg("--quiet")
+        .args(&job.args)
         .stdout(log.try_clone()?)
         .stderr(log)
         .status()
@@ -418,9 +424,24 @@ fn train_child(exe: &Path, job: &TrainJob) -> Result<()> {
     if !status.success() {
         let text = std::fs::read_to_string(&log_path).unwrap_or_default();
         let tail: Vec<&str> = text.lines().rev().take(20).collect();
-        bail!("{}: `redm train` failed ({status}); the end of {}:\n{}", job.label, log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
+        bail!("{}: `redm {}` failed ({status}); the end of {}:\n{}", job.label, job.args[0], log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
     }
     Ok(())
+}
+
+/// A finished run's final policy and candidate set.
+fn finished_run(run: &TrainJob, seconds: f64, device: Device) -> Result<FinishedRun> {
+    let sac = rehearsal::load_policy(&run.cfg, &run.dir, device)?;
+    let models = rehearsal::load_candidates(&run.dir, &run.cfg, rehearsal::CandidateSet::Generated, device)?;
+    Ok(FinishedRun { sac, models, seconds })
+}
+
+/// Trains every run with [`run_jobs`] and loads what each one ended with.
+fn train_runs(runs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<FinishedRun>> {
+    let jobs = runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?;
+    let threads = runs.iter().map(|r| r.cfg.run.threads).max().unwrap_or(1);
+    let seconds = run_jobs(&jobs, threads, parallel)?;
+    runs.iter().zip(seconds).map(|(r, t)| finished_run(r, t, device)).collect()
 }
 
 fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episodes: usize, seed: u64, device: Device) -> Result<EvalResult> {
@@ -428,27 +449,73 @@ fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episod
     evaluate(&mut env, &mut ContextActor::new(sac, task, device), episodes, seed)
 }
 
-/// The online-SAC expert's final return for `spec`, trained in `exp` or read from the cache
+/// The online-SAC expert of `task` at `param` in a zero-data table: read from the cache
 /// `<runs_dir>/<task>/expert-cache/` where an identical expert (same SAC config, env parameter,
-/// steps, evaluation episodes, seed and redm version) was trained before: experts do not depend on
-/// anything ReDM does, and five of them cost ~25 min per zero-data table on 2 cores.
-fn expert_return(spec: &OnlineSpec, config: &Config, exp: &RunDir) -> Result<f64> {
-    let param = spec.param.unwrap_or(spec.task.param().default);
-    // "seeded": trained from seed_everything(seed), as `redm experiment sac-online` trains; experts
-    // cached before were trained from whatever state the experiment's runs left the generators in.
-    let key = json!({"sac": config.sac, "task": spec.task.name(), "param": param, "steps": spec.total_steps, "episodes": spec.eval_episodes, "seed": spec.seed, "seeded": true, "redm": env!("CARGO_PKG_VERSION")});
-    let (file, cached) = run::cache_entry(&config.run.runs_dir, spec.task.name(), "expert", &format!("{param}_s{}_", spec.seed), &key);
-    if let Some(r) = cached.context("delete it to retrain")?.and_then(|c| c["final_eval_mean"].as_f64()) {
-        eprintln!("expert {} {param}: {r:.1} from {}", spec.task, file.display());
-        return Ok(r);
+/// steps, evaluation episodes, seed and redm version) was trained before, or trained as a
+/// `redm expert` job into `dir`: experts do not depend on anything ReDM does, and five of them
+/// cost ~25 min per zero-data table on 2 cores.
+struct Expert {
+    cfg: Config,
+    steps: i64,
+    dir: PathBuf,
+    file: PathBuf,
+    key: serde_json::Value,
+    cached: Option<f64>,
+}
+
+impl Expert {
+    fn new(config: &Config, task: Task, param: f64, args: &ExperimentArgs, exp: &RunDir) -> Result<Expert> {
+        let steps = if args.quick { 1_000 } else { match task { Task::InvertedPendulum => 30_000, _ => 50_000 } };
+        let mut cfg = config.clone();
+        cfg.run.task = task;
+        cfg.run.param = Some(param);
+        cfg.run.seed = args.seeds[0];
+        cfg.eval.episodes = if args.quick { 1 } else { config.eval.episodes };
+        if args.quick {
+            cfg.sac.learning_starts = 500;
+        }
+        // "seeded": trained from seed_everything(seed), as `redm experiment sac-online` trains;
+        // experts cached before were trained from whatever state the table's runs had left the
+        // generators in.
+        let key = json!({"sac": cfg.sac, "task": task.name(), "param": param, "steps": steps, "episodes": cfg.eval.episodes, "seed": cfg.run.seed, "seeded": true, "redm": env!("CARGO_PKG_VERSION")});
+        let (file, cached) = run::cache_entry(&config.run.runs_dir, task.name(), "expert", &format!("{param}_s{}_", cfg.run.seed), &key);
+        let cached = cached.context("delete it to retrain")?.and_then(|c| c["final_eval_mean"].as_f64());
+        if let Some(r) = cached {
+            eprintln!("expert {task} {param}: {r:.1} from {}", file.display());
+        }
+        Ok(Expert { cfg, steps, dir: exp.path.join(task.name()).join(format!("expert_{param}")), file, key, cached })
     }
-    let edir = exp.child(&format!("{}/expert_{param}", spec.task.name()))?;
+
+    /// The `redm expert` job that trains it (None when cached).
+    fn job(&self) -> Result<Option<Job>> {
+        let label = format!("expert {} {}", self.cfg.run.task, self.cfg.run.param.unwrap_or(f64::NAN));
+        self.cached.is_none().then(|| Job::new(&label, &self.cfg, &self.dir, &["expert", "--steps", &self.steps.to_string()])).transpose()
+    }
+
+    /// Its final return: cached, or read from its job's `report.json` (and cached then).
+    fn final_return(&self) -> Result<f64> {
+        if let Some(r) = self.cached {
+            return Ok(r);
+        }
+        let path = self.dir.join("report.json");
+        let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
+        let r = report["final_eval_mean"].as_f64().with_context(|| format!("{}: no final_eval_mean", path.display()))?;
+        let dir = self.file.parent().expect("a cache entry has a folder");
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        write_json(&self.file, &json!({"key": self.key, "final_eval_mean": r, "trained_in": self.dir}))?;
+        Ok(r)
+    }
+}
+
+/// `redm expert` (the job of [`Expert`]): the building-block SAC trained online on `config`'s
+/// task at `run.param` for `steps` env steps from `seed_everything(run.seed)`, evaluated once at
+/// the end over `eval.episodes` episodes; writes `report.json` into `dir`.
+pub fn train_expert(config: &Config, steps: i64, dir: &RunDir, device: Device) -> Result<OnlineReport> {
+    let spec = OnlineSpec { task: config.run.task, param: config.run.param, total_steps: steps, eval_every: steps, eval_episodes: config.eval.episodes, threshold: None, seed: config.run.seed, device };
     run::seed_everything(spec.seed);
-    let report = sac::train_online(spec, &config.sac, &edir)?.1;
-    let dir = file.parent().expect("a cache entry has a folder");
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    write_json(&file, &json!({"key": key, "final_eval_mean": report.final_eval_mean, "trained_in": edir.path}))?;
-    Ok(report.final_eval_mean)
+    let report = sac::train_online(&spec, &config.sac, dir)?.1;
+    write_json(&dir.path.join("report.json"), &serde_json::to_value(&report)?)?;
+    Ok(report)
 }
 
 fn eval_random(task: Task, param: f64, episodes: usize, seed: u64) -> Result<EvalResult> {
@@ -493,15 +560,26 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     let (mut fig1, mut fig2, mut fig11) = (vec![], vec![], vec![]);
     let mut runs_md = String::from("| task | seed | training wall time (s) | peak RSS (MiB) |\n|---|---|---|---|\n");
     let start = Instant::now();
-    let mut jobs = Vec::new();
+    let mut runs = Vec::new();
+    let mut experts = Vec::new();
     for &task in &tasks {
         for &seed in &args.seeds {
             let label = format!("zero-data {task} seed {seed}");
-            jobs.push(TrainJob { label, cfg: task_config(task, overrides, args, seed)?, dir: exp.path.join(task.name()).join(format!("seed_{seed}")) });
+            runs.push(TrainJob { label, cfg: task_config(task, overrides, args, seed)?, dir: exp.path.join(task.name()).join(format!("seed_{seed}")) });
+        }
+        for &param in task.param().paper_values {
+            experts.push(Expert::new(config, task, param, args, &exp)?);
         }
     }
-    let mut finished = train_runs(&jobs, args.jobs, device)?.into_iter().zip(&jobs);
+    // The experts that are not cached train in the same queue, after the runs.
+    let mut jobs = runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?;
+    for e in &experts {
+        jobs.extend(e.job()?);
+    }
+    let seconds = run_jobs(&jobs, config.run.threads, args.jobs)?;
     let training_wall = start.elapsed().as_secs_f64();
+    let mut finished = runs.iter().zip(seconds).map(|(r, t)| finished_run(r, t, device)).collect::<Result<Vec<_>>>()?.into_iter().zip(&runs);
+    let mut expert_returns = experts.iter().map(Expert::final_return).collect::<Result<Vec<_>>>()?.into_iter();
     for &task in &tasks {
         let p = task.param();
         let episodes = if args.quick { 1 } else { config.eval.episodes };
@@ -527,14 +605,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         let mut rel_series = vec![];
         for (i, &param) in p.paper_values.iter().enumerate() {
             let randoms: Vec<f64> = args.seeds.iter().map(|&s| eval_random(task, param, episodes, s + 20_000).map(|r| r.mean)).collect::<Result<_>>()?;
-            let expert_steps = if args.quick { 1_000 } else { match task { Task::InvertedPendulum => 30_000, _ => 50_000 } };
-            let mut ecfg = config.clone();
-            ecfg.run.task = task;
-            if args.quick {
-                ecfg.sac.learning_starts = 500;
-            }
-            let spec = OnlineSpec { task, param: Some(param), total_steps: expert_steps, eval_every: expert_steps, eval_episodes: episodes, threshold: None, seed: args.seeds[0], device };
-            let expert = expert_return(&spec, &ecfg, &exp)?;
+            let expert = expert_returns.next().expect("one expert per task and parameter");
             let (rm, rs) = mean_std(&redm[i]);
             let (qm, qs) = mean_std(&randoms);
             let rel = (rm - qm) / (expert - qm);
@@ -552,14 +623,15 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     }
     let wall = start.elapsed().as_secs_f64();
     md = format!(
-        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nEach run is a `redm train` process, {} at a time; all {} took {training_wall:.0} s. Peak RSS is each run's high-water mark (Linux VmHWM, `peak_rss_mib` of its `iteration.csv`).\n\n{runs_md}",
+        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nEach run (`redm train`) and each expert not in the cache (`redm expert`) is a process of its own, {} at a time; the {} runs and {} experts took {training_wall:.0} s. Peak RSS is each run's high-water mark (Linux VmHWM, `peak_rss_mib` of its `iteration.csv`).\n\n{runs_md}",
         args.seeds,
         args.config_source("`configs/<task>.toml`"),
         if args.quick { " (quick settings)" } else { "" },
         if args.quick { 1 } else { config.eval.episodes },
         args.seeds[0],
         args.jobs,
-        jobs.len()
+        runs.len(),
+        jobs.len() - runs.len()
     );
     std::fs::write(exp.path.join("zero_data.csv"), &csv)?;
     write_summary(&exp.path, &md)?;

@@ -153,6 +153,18 @@ enum Command {
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
         jobs: u64,
     },
+    /// The online-SAC expert of one parameter of `experiment zero-data` (its job), trained into
+    /// --run-dir with `report.json`.
+    #[command(hide = true)]
+    Expert {
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Env steps; one evaluation at the end.
+        #[arg(long)]
+        steps: i64,
+        #[arg(long, value_name = "DIR")]
+        run_dir: PathBuf,
+    },
     /// List the tasks, their spaces and their parameters.
     Envs,
     /// Benchmarks against a reference doing the same work in the same invocation.
@@ -295,7 +307,7 @@ fn real_main(cli: Cli) -> Result<()> {
     let common = &cli.common;
     let task_args = match &cli.command {
         Command::Train { task, .. } | Command::Eval { task, .. } | Command::Finetune { task, .. } => Some(task),
-        Command::Collect { task, .. } | Command::Experiment { task, .. } => Some(task),
+        Command::Collect { task, .. } | Command::Experiment { task, .. } | Command::Expert { task, .. } => Some(task),
         Command::Bench { which: Bench::Bridge { task, .. } } => Some(task),
         _ => None,
     };
@@ -463,6 +475,12 @@ fn real_main(cli: Cli) -> Result<()> {
             redm::export::export_policy(&mut trained.sac, config.run.task, &trained.run.path.join("export"))?;
             export_candidates(&trained.run.path, &config, device)?;
             println!("trained {} candidate models in {:.0} s; run directory {} (TorchScript policy in export/)", trained.models.len(), t0.elapsed().as_secs_f64(), trained.run.path.display());
+            Ok(())
+        }
+        Command::Expert { steps, run_dir, .. } => {
+            let dir = RunDir::at(run_dir, &config, "expert")?;
+            let report = redm::experiments::train_expert(&config, steps, &dir, device)?;
+            println!("expert {} at {:?}: final eval {:.1}; run directory {}", config.run.task, config.run.param, report.final_eval_mean, dir.path.display());
             Ok(())
         }
         Command::Export { run_dir } => {
