@@ -37,7 +37,7 @@ pub struct ExperimentArgs {
     pub sizes: Option<Vec<usize>>,
     pub kinds: Option<Vec<crate::collect::Kind>>,
     pub algos: Option<Vec<crate::offline::OfflineAlgo>>,
-    /// zero-data / ablation: training runs at once ([`train_runs`]).
+    /// zero-data / ablation: training runs at once ([`run_jobs`]).
     pub jobs: usize,
 }
 
@@ -337,11 +337,10 @@ struct TrainJob {
     dir: PathBuf,
 }
 
-/// A finished run of [`train_runs`]: its final policy and candidates, and its wall time.
+/// What a finished run ended with: its final policy and candidates.
 struct FinishedRun {
     sac: sac::Sac,
     models: Vec<GaussianEnsemble>,
-    seconds: f64,
 }
 
 /// One child process of an experiment: what it is called, its directory (its config is
@@ -349,16 +348,15 @@ struct FinishedRun {
 struct Job {
     label: String,
     dir: PathBuf,
-    args: Vec<String>,
+    args: Vec<std::ffi::OsString>,
 }
 
 impl Job {
     fn new(label: &str, cfg: &Config, dir: &Path, command: &[&str]) -> Result<Job> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         std::fs::write(dir.join("config.toml"), cfg.to_toml()?)?;
-        let path = |p: PathBuf| p.to_string_lossy().into_owned();
-        let mut args: Vec<String> = command.iter().map(|a| a.to_string()).collect();
-        args.extend(["--config".into(), path(dir.join("config.toml")), "--run-dir".into(), path(dir.to_path_buf()), "--quiet".into()]);
+        let mut args: Vec<std::ffi::OsString> = command.iter().map(Into::into).collect();
+        args.extend(["--config".into(), dir.join("config.toml").into(), "--run-dir".into(), dir.into(), "--quiet".into()]);
         Ok(Job { label: label.into(), dir: dir.to_path_buf(), args })
     }
 
@@ -424,24 +422,16 @@ fn run_child(exe: &Path, job: &Job) -> Result<()> {
     if !status.success() {
         let text = std::fs::read_to_string(&log_path).unwrap_or_default();
         let tail: Vec<&str> = text.lines().rev().take(20).collect();
-        bail!("{}: `redm {}` failed ({status}); the end of {}:\n{}", job.label, job.args[0], log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
+        bail!("{}: `redm {}` failed ({status}); the end of {}:\n{}", job.label, job.args[0].to_string_lossy(), log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
     }
     Ok(())
 }
 
 /// A finished run's final policy and candidate set.
-fn finished_run(run: &TrainJob, seconds: f64, device: Device) -> Result<FinishedRun> {
+fn finished_run(run: &TrainJob, device: Device) -> Result<FinishedRun> {
     let sac = rehearsal::load_policy(&run.cfg, &run.dir, device)?;
     let models = rehearsal::load_candidates(&run.dir, &run.cfg, rehearsal::CandidateSet::Generated, device)?;
-    Ok(FinishedRun { sac, models, seconds })
-}
-
-/// Trains every run with [`run_jobs`] and loads what each one ended with.
-fn train_runs(runs: &[TrainJob], parallel: usize, device: Device) -> Result<Vec<FinishedRun>> {
-    let jobs = runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?;
-    let threads = runs.iter().map(|r| r.cfg.run.threads).max().unwrap_or(1);
-    let seconds = run_jobs(&jobs, threads, parallel)?;
-    runs.iter().zip(seconds).map(|(r, t)| finished_run(r, t, device)).collect()
+    Ok(FinishedRun { sac, models })
 }
 
 fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episodes: usize, seed: u64, device: Device) -> Result<EvalResult> {
@@ -578,7 +568,8 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     }
     let seconds = run_jobs(&jobs, config.run.threads, args.jobs)?;
     let training_wall = start.elapsed().as_secs_f64();
-    let mut finished = runs.iter().zip(seconds).map(|(r, t)| finished_run(r, t, device)).collect::<Result<Vec<_>>>()?.into_iter().zip(&runs);
+    // Each run's policy and candidates are loaded when its turn comes, not all at once.
+    let mut finished = runs.iter().zip(seconds);
     let mut expert_returns = experts.iter().map(Expert::final_return).collect::<Result<Vec<_>>>()?.into_iter();
     for &task in &tasks {
         let p = task.param();
@@ -587,9 +578,10 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         let mut redm: Vec<Vec<f64>> = vec![vec![]; p.paper_values.len()];
         let (mut err, mut err_rand, mut curves) = (vec![], vec![], vec![]);
         for &seed in &args.seeds {
-            let (run, job) = finished.next().expect("one run per task and seed");
+            let (job, seconds) = finished.next().expect("one run per task and seed");
+            let run = finished_run(job, device)?;
             let peak = iteration_series(&job.dir, "peak_rss_mib")?.last().copied().unwrap_or(f64::NAN);
-            runs_md += &format!("| {task} | {seed} | {:.0} | {peak:.0} |\n", run.seconds);
+            runs_md += &format!("| {task} | {seed} | {:.0} | {peak:.0} |\n", seconds);
             for (i, &param) in p.paper_values.iter().enumerate() {
                 redm[i].push(eval_context_policy(&run.sac, task, param, episodes, seed + 20_000, device)?.mean);
             }
@@ -668,11 +660,13 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
             jobs.push(TrainJob { label: format!("ablation {name} seed {seed}"), cfg: task_config(task, &ov, args, seed)?, dir: exp.path.join(name).join(format!("seed_{seed}")) });
         }
     }
-    let mut finished = train_runs(&jobs, args.jobs, device)?.into_iter().zip(&jobs);
+    run_jobs(&jobs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, config.run.threads, args.jobs)?;
+    let mut finished = jobs.iter();
     for name in names {
         let (mut finals, mut in_models, mut real_short) = (vec![], vec![], vec![]);
         for &seed in &args.seeds {
-            let (trained, job) = finished.next().expect("one run per variant and seed");
+            let job = finished.next().expect("one run per variant and seed");
+            let trained = finished_run(job, device)?;
             let episodes = job.cfg.eval.episodes;
             finals.push(eval_context_policy(&trained.sac, task, 1.0, episodes, seed + 20_000, device)?.mean);
             // Same real initial states for the candidates and the real env.
