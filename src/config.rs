@@ -235,6 +235,27 @@ impl Config {
         out
     }
 
+    /// The `section.key`s where `other` differs from `self`, each as `key (self's value, other's
+    /// value)`; empty when they are equal.
+    pub fn differences(&self, other: &Config) -> Vec<String> {
+        fn flatten(prefix: &str, v: &serde_json::Value, out: &mut std::collections::BTreeMap<String, String>) {
+            match v {
+                serde_json::Value::Object(m) => m.iter().for_each(|(k, v)| flatten(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out)),
+                other => {
+                    out.insert(prefix.to_string(), other.to_string());
+                }
+            }
+        }
+        let [mut a, mut b] = [Default::default(), Default::default()];
+        flatten("", &serde_json::to_value(self).unwrap_or_default(), &mut a);
+        flatten("", &serde_json::to_value(other).unwrap_or_default(), &mut b);
+        let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+        keys.into_iter()
+            .filter(|k| a.get(*k) != b.get(*k))
+            .map(|k| format!("{k} ({}, {})", a.get(k).map_or("absent", |v| v), b.get(k).map_or("absent", |v| v)))
+            .collect()
+    }
+
     /// FNV-1a hash of the resolved TOML, recorded with checkpoints to tell configs apart.
     pub fn hash(&self) -> String {
         fnv1a(&self.to_toml().unwrap_or_default())
@@ -423,5 +444,13 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let p = write(d.path(), &c.to_toml().unwrap());
         assert_eq!(Config::load(Some(&p), &[]).unwrap(), c);
+    }
+
+    #[test]
+    fn differences_name_each_changed_key_with_both_values() {
+        let c = Config::load(None, &[]).unwrap();
+        assert!(c.differences(&c.clone()).is_empty());
+        let d = Config::load(None, &[Override::set("redm.e_total=3"), Override::set("sac.hidden=[32,32]"), Override::set("run.param=1.5")]).unwrap();
+        assert_eq!(c.differences(&d), [format!("redm.e_total ({}, 3)", c.redm.e_total), "run.param (absent, 1.5)".to_string(), "sac.hidden ([256,256], [32,32])".to_string()]);
     }
 }

@@ -37,11 +37,27 @@ pub struct ExperimentArgs {
     pub sizes: Option<Vec<usize>>,
     pub kinds: Option<Vec<crate::collect::Kind>>,
     pub algos: Option<Vec<crate::offline::OfflineAlgo>>,
-    /// zero-data / ablation: training runs at once ([`run_jobs`]).
+    /// Training runs at once ([`run_jobs`]).
     pub jobs: usize,
+    /// `--resume DIR`: continue the killed experiment in DIR ([`Job::new`] says what each of its
+    /// runs does).
+    pub resume: Option<PathBuf>,
 }
 
 impl ExperimentArgs {
+    /// The experiment's directory: a new one, or with `--resume` the killed one, which must be a
+    /// `kind` directory.
+    fn dir(&self, config: &Config, kind: &str) -> Result<RunDir> {
+        let Some(dir) = &self.resume else { return RunDir::create(config, kind) };
+        let meta = dir.join("run.json");
+        let text = std::fs::read_to_string(&meta).with_context(|| format!("--resume {}: reading {} (expected the directory of a `redm experiment`)", dir.display(), meta.display()))?;
+        let run: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("--resume: {} is not JSON", meta.display()))?;
+        if run["algo"] != kind {
+            bail!("--resume {}: the directory of `{}` (algo in {}), not of `{kind}`", dir.display(), run["algo"].as_str().unwrap_or("?"), meta.display());
+        }
+        Ok(RunDir { path: dir.clone() })
+    }
+
     /// Where the configs come from, for the summaries.
     fn config_source(&self, shipped: &str) -> String {
         self.config_file.as_ref().map_or_else(|| shipped.to_string(), |f| format!("`{}`", f.display()))
@@ -66,6 +82,9 @@ pub const NAMES: &[&str] = &["sac-online", "ppo-online", "dynamics-fit", "zero-d
 pub fn run(name: &str, config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
     if !matches!(name, "limited-data" | "mismatch") && (args.sizes.is_some() || args.kinds.is_some() || args.algos.is_some()) {
         bail!("--sizes, --kinds and --algos choose rows of limited-data and mismatch, not of `{name}`");
+    }
+    if matches!(name, "sac-online" | "ppo-online" | "dynamics-fit") && (args.jobs > 1 || args.resume.is_some()) {
+        bail!("--jobs and --resume are for the paper's tables (zero-data, ablation, limited-data, mismatch, finetune), not `{name}`");
     }
     match name {
         "sac-online" | "ppo-online" => online(name, config, args, device),
@@ -344,25 +363,67 @@ struct FinishedRun {
 }
 
 /// One child process of an experiment: what it is called, its directory (its config is
-/// `DIR/config.toml`, its output goes to `DIR/train.log`) and the `redm` arguments it runs.
+/// `DIR/config.toml`, its output goes to `DIR/train.log`, `DIR/job.json` marks it finished) and
+/// the `redm` arguments it runs.
 struct Job {
     label: String,
     dir: PathBuf,
     args: Vec<std::ffi::OsString>,
+    /// The wall time of an earlier attempt that finished (`--resume`): it is not run again.
+    done: Option<f64>,
 }
 
 impl Job {
-    fn new(label: &str, cfg: &Config, dir: &Path, command: &[&str]) -> Result<Job> {
+    /// The job `redm <command> --config DIR/config.toml --run-dir DIR` of `cfg`. Where DIR exists
+    /// (only under `--resume`), it must have been started with the same config, up to where it
+    /// runs (threads, device, runs_dir, the path naming its dataset); then a finished job is kept, a `resumable` one
+    /// (`redm <command> --resume`) continues from its last checkpoint, and any other starts
+    /// again in an emptied DIR (it holds nothing that could be continued).
+    fn new(label: &str, cfg: &Config, dir: &Path, command: &[&str], resumable: bool) -> Result<Job> {
+        let saved = dir.join("config.toml");
+        let mut job = Job { label: label.into(), dir: dir.to_path_buf(), args: command.iter().map(Into::into).collect(), done: None };
+        if saved.exists() {
+            let mut before = Config::load(Some(&saved), &[])?;
+            before.run.threads = cfg.run.threads;
+            before.run.device.clone_from(&cfg.run.device);
+            before.run.runs_dir.clone_from(&cfg.run.runs_dir);
+            // The experiment's data, named from wherever `--resume` names the experiment.
+            if std::fs::canonicalize(&before.offline.dataset).ok().is_some_and(|p| std::fs::canonicalize(&cfg.offline.dataset).is_ok_and(|q| p == q)) {
+                before.offline.dataset.clone_from(&cfg.offline.dataset);
+            }
+            let differ = before.differences(cfg);
+            if !differ.is_empty() {
+                bail!("{label}: {} was started with another config (keys: {}); resume with the command line that started the experiment", saved.display(), differ.join(", "));
+            }
+            let marker = dir.join("job.json");
+            if marker.exists() {
+                let done: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&marker)?).with_context(|| format!("{}: not JSON", marker.display()))?;
+                job.done = Some(done["wall_s"].as_f64().with_context(|| format!("{}: no wall_s", marker.display()))?);
+                eprintln!("{label}: finished before, kept ({})", dir.display());
+                return Ok(job);
+            }
+            if resumable && dir.join("checkpoints").join("state.json").exists() {
+                // `redm train --resume` reads the run's config.toml: the new one runs it where it runs now.
+                std::fs::write(&saved, cfg.to_toml()?)?;
+                job.args.extend(["--resume".into(), dir.into(), "--quiet".into()]);
+                eprintln!("{label}: resumes from its last checkpoint ({})", dir.display());
+                return Ok(job);
+            }
+            if dir.join("train.log").exists() {
+                eprintln!("{label}: nothing to continue, starts again ({})", dir.display());
+            }
+            std::fs::remove_dir_all(dir).with_context(|| format!("emptying {}", dir.display()))?;
+        }
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        std::fs::write(dir.join("config.toml"), cfg.to_toml()?)?;
-        let mut args: Vec<std::ffi::OsString> = command.iter().map(Into::into).collect();
-        args.extend(["--config".into(), dir.join("config.toml").into(), "--run-dir".into(), dir.into(), "--quiet".into()]);
-        Ok(Job { label: label.into(), dir: dir.to_path_buf(), args })
+        std::fs::write(&saved, cfg.to_toml()?)?;
+        job.args.extend(["--config".into(), saved.into(), "--run-dir".into(), dir.into(), "--quiet".into()]);
+        Ok(job)
     }
 
-    /// `redm train` of a run.
+    /// `redm train` of a run; it resumes unless it is TD3+BC's (which has no per-epoch checkpoint).
     fn train(run: &TrainJob) -> Result<Job> {
-        Job::new(&run.label, &run.cfg, &run.dir, &["train"])
+        let td3bc = !run.cfg.offline.dataset.is_empty() && run.cfg.offline.algo == crate::offline::OfflineAlgo::Td3bc;
+        Job::new(&run.label, &run.cfg, &run.dir, &["train"], !td3bc)
     }
 }
 
@@ -388,10 +449,13 @@ fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<Vec<f64>> {
                 while !failed.load(Ordering::SeqCst) {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
-                    let t0 = Instant::now();
-                    let done = run_child(&exe, job).map(|()| t0.elapsed().as_secs_f64());
+                    let done = match job.done {
+                        Some(t) => Ok(t),
+                        None => run_child(&exe, job),
+                    };
                     match &done {
-                        Ok(t) => bar.suspend(|| eprintln!("{}: done in {t:.0} s ({})", job.label, job.dir.display())),
+                        Ok(t) if job.done.is_none() => bar.suspend(|| eprintln!("{}: done in {t:.0} s ({})", job.label, job.dir.display())),
+                        Ok(_) => {}
                         Err(_) => failed.store(true, Ordering::SeqCst),
                     }
                     *seconds[i].lock().expect("no worker panicked") = Some(done);
@@ -408,11 +472,13 @@ fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<Vec<f64>> {
     seconds.into_iter().map(|t| t.expect("no job failed, so every job ran")).collect()
 }
 
-/// One job in a child process; on failure the error names the job and ends with the last lines
-/// of its log.
-fn run_child(exe: &Path, job: &Job) -> Result<()> {
+/// One job in a child process; returns its wall time and marks it finished (`job.json`). On
+/// failure the error names the job and ends with the last lines of its log.
+fn run_child(exe: &Path, job: &Job) -> Result<f64> {
+    let t0 = Instant::now();
     let log_path = job.dir.join("train.log");
-    let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    // A resumed job's log continues the killed attempt's.
+    let log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
     let status = std::process::Command::new(exe)
         .args(&job.args)
         .stdout(log.try_clone()?)
@@ -424,7 +490,9 @@ fn run_child(exe: &Path, job: &Job) -> Result<()> {
         let tail: Vec<&str> = text.lines().rev().take(20).collect();
         bail!("{}: `redm {}` failed ({status}); the end of {}:\n{}", job.label, job.args[0].to_string_lossy(), log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
     }
-    Ok(())
+    let wall_s = t0.elapsed().as_secs_f64();
+    write_json(&job.dir.join("job.json"), &json!({"label": job.label, "args": job.args.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>(), "wall_s": wall_s, "finished_utc": chrono::Utc::now().to_rfc3339()}))?;
+    Ok(wall_s)
 }
 
 /// A finished run's final policy and candidate set.
@@ -479,7 +547,7 @@ impl Expert {
     /// The `redm expert` job that trains it (None when cached).
     fn job(&self) -> Result<Option<Job>> {
         let label = format!("expert {} {}", self.cfg.run.task, self.cfg.run.param.unwrap_or(f64::NAN));
-        self.cached.is_none().then(|| Job::new(&label, &self.cfg, &self.dir, &["expert", "--steps", &self.steps.to_string()])).transpose()
+        self.cached.is_none().then(|| Job::new(&label, &self.cfg, &self.dir, &["expert", "--steps", &self.steps.to_string()], false)).transpose()
     }
 
     /// Its final return: cached, or read from its job's `report.json` (and cached then).
@@ -544,7 +612,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     let mut exp_cfg = config.clone();
     exp_cfg.run.task = tasks[0];
     exp_cfg.run.seed = args.seeds[0];
-    let exp = RunDir::create(&exp_cfg, "experiment-zero-data")?;
+    let exp = args.dir(&exp_cfg, "experiment-zero-data")?;
     let mut csv = String::from("task,param,redm_mean,redm_std,random_mean,random_std,expert,relative,beats_random_2se,seeds_above_random,seeds,redm_per_seed\n");
     let mut md = String::from("| task | parameter | ReDM | random | expert (SAC online) | relative score | ReDM > random + 2 SE | seeds above random | ReDM per seed |\n|---|---|---|---|---|---|---|---|---|\n");
     let (mut fig1, mut fig2, mut fig11) = (vec![], vec![], vec![]);
@@ -642,7 +710,7 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
     let mut exp_cfg = config.clone();
     exp_cfg.run.task = task;
     exp_cfg.run.seed = args.seeds[0];
-    let exp = RunDir::create(&exp_cfg, "experiment-ablation")?;
+    let exp = args.dir(&exp_cfg, "experiment-ablation")?;
     let variants = [Ablation::None, Ablation::NoDiversity, Ablation::NoEligibility, Ablation::RandomModels];
     let steps = 100i64;
     let mut md = format!("| variant | real return (gravity 1.0) | policy return in its candidates ({steps} steps) | real return ({steps} steps) |\n|---|---|---|---|\n");
@@ -722,7 +790,7 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     let mut exp_cfg = config.clone();
     exp_cfg.run.task = task;
     exp_cfg.run.seed = args.seeds[0];
-    let exp = RunDir::create(&exp_cfg, "experiment-finetune")?;
+    let exp = args.dir(&exp_cfg, "experiment-finetune")?;
     let mut ft_ov: Vec<Override> = overrides.to_vec();
     if args.quick {
         ft_ov.extend(["finetune.episodes=2", "finetune.eval_at=[0,1,2]", "finetune.updates_per_step=2"].iter().map(|s| Override::set(s)));
@@ -731,18 +799,16 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     let methods = ["redm", "scratch"];
     let mut results: Vec<Vec<Vec<Vec<crate::finetune::FinetunePoint>>>> = vec![vec![vec![]; methods.len()]; params.len()];
     let start = Instant::now();
-    for &seed in &args.seeds {
-        let (rehearsed_cfg, ckpt) = match &args.from {
-            Some(dir) => (Config::load(Some(&dir.join("config.toml")), &[])?, dir.join("checkpoints/policy.safetensors")),
-            None => {
-                let cfg = task_config(task, overrides, args, seed)?;
-                run::seed_everything(seed);
-                let dir = exp.child(&format!("rehearsal/seed_{seed}"))?;
-                std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
-                let trained = rehearsal::train(&cfg, dir, false, device)?;
-                (cfg, trained.run.path.join("checkpoints/policy.safetensors"))
-            }
-        };
+    // The rehearsed policies: `--from`'s, or a run per seed.
+    let rehearsed: Vec<(Config, PathBuf)> = match &args.from {
+        Some(dir) => vec![(Config::load(Some(&dir.join("config.toml")), &[])?, dir.clone()); args.seeds.len()],
+        None => {
+            let runs = args.seeds.iter().map(|&seed| Ok(TrainJob { label: format!("finetune {task} rehearsal seed {seed}"), cfg: task_config(task, overrides, args, seed)?, dir: exp.path.join("rehearsal").join(format!("seed_{seed}")) })).collect::<Result<Vec<_>>>()?;
+            run_jobs(&runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, config.run.threads, args.jobs)?;
+            runs.into_iter().map(|r| (r.cfg, r.dir)).collect()
+        }
+    };
+    for (&seed, (rehearsed_cfg, rehearsed_dir)) in args.seeds.iter().zip(&rehearsed) {
         for (i, &param) in params.iter().enumerate() {
             for (j, method) in methods.iter().enumerate() {
                 let mut ov = ft_ov.clone();
@@ -750,11 +816,13 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
                 ov.push(Override::flag("seed", "run.seed", seed as i64));
                 let cfg = Config::from_toml(&rehearsed_cfg.to_toml()?, "the rehearsed run's config", &ov)?;
                 run::seed_everything(seed);
-                let mut sac = rehearsal::new_policy(&cfg, device)?;
-                if *method == "redm" {
-                    sac.load(&ckpt)?;
+                let mut sac = if *method == "redm" { rehearsal::load_policy(&cfg, rehearsed_dir, device)? } else { rehearsal::new_policy(&cfg, device)? };
+                // Short runs: a resumed experiment does them again from the start.
+                let name = format!("{}_{param}/{method}/seed_{seed}", p.name);
+                if exp.path.join(&name).exists() {
+                    std::fs::remove_dir_all(exp.path.join(&name)).with_context(|| format!("emptying {}", exp.path.join(&name).display()))?;
                 }
-                let dir = exp.child(&format!("{}_{param}/{method}/seed_{seed}", p.name))?;
+                let dir = exp.child(&name)?;
                 let points = crate::finetune::finetune(&cfg, &mut sac, None, &dir, device)?;
                 eprintln!("finetune {task} {}={param} {method} seed {seed}: {:?} ({:.0} s so far)", p.name, points.iter().map(|q| q.return_mean).collect::<Vec<_>>(), start.elapsed().as_secs_f64());
                 results[i][j].push(points);
@@ -796,6 +864,29 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     Ok(())
 }
 
+/// The `kind` dataset of `task` for an offline table: collected by `redm collect` at gravity 1.0
+/// with `seed` into `<exp>/data/<task>-<kind>.hdf5`, with a subset per nonzero entry of `sizes`.
+/// `<exp>/data/<task>-<kind>.json` marks it complete, so a resumed experiment collects only
+/// what it lacks.
+fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, seed: u64, sizes: &[usize], device: Device) -> Result<PathBuf> {
+    let data = exp.path.join("data");
+    let file = data.join(format!("{}-{kind}.hdf5", task.name()));
+    let marker = data.join(format!("{}-{kind}.json", task.name()));
+    let subsets: Vec<usize> = sizes.iter().copied().filter(|&k| k > 0).collect();
+    if marker.exists() && subsets.iter().all(|&k| crate::collect::subset_path(&file, k).exists()) {
+        eprintln!("{task} {kind} data: collected before ({})", file.display());
+        return Ok(file);
+    }
+    let mut cfg = base.clone();
+    cfg.run.seed = seed;
+    cfg.run.param = Some(1.0);
+    cfg.run.runs_dir.clone_from(&data);
+    std::fs::create_dir_all(&data).with_context(|| format!("creating {}", data.display()))?;
+    let collected = crate::collect::collect(&cfg, kind, Some(&file), &subsets, device)?;
+    write_json(&marker, &json!({"file": collected.file, "subsets": collected.subsets, "collected_in": collected.run.path}))?;
+    Ok(collected.file)
+}
+
 /// The offline tables of paper Section 4.3, one mechanism for both:
 /// - `limited-data` (Table 1 / 4): HalfCheetah and Hopper random data cut to 200 and 5000
 ///   transitions; ReDM-o, MAPLE, MOPO, TD3+BC; evaluated in the data's own env.
@@ -818,7 +909,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
     let mut exp_cfg = config.clone();
     exp_cfg.run.task = tasks[0];
     exp_cfg.run.seed = args.seeds[0];
-    let exp = RunDir::create(&exp_cfg, &format!("experiment-{name}"))?;
+    let exp = args.dir(&exp_cfg, &format!("experiment-{name}"))?;
     let quick_ov: Vec<Override> = if args.quick {
         ["collect.size=2000", "collect.medium_max_steps=2000", "collect.eval_every=1000", "sac.learning_starts=500", "offline.epochs=2", "offline.sac_updates_per_epoch=10", "offline.eval_every=2", "offline.generation_interval=2", "offline.planner_steps=100", "offline.pretrain_epochs=1", "offline.rollout_batch=32", "dynamics.max_epochs=3", "redm.e_model=1", "redm.generation_rollouts=4", "redm.planner_trajectories=4", "redm.horizon=5", "offline.rollout_horizon=5", "eval.episodes=1"]
             .iter()
@@ -830,81 +921,81 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
     let mut csv = String::from("task,data,size,algo,eval_param,score_mean,score_std,return_mean,seeds\n");
     let mut md = format!("| data | algorithm | {} |\n|---|---|{}\n", eval_params.iter().map(|p| format!("gravity {p}")).collect::<Vec<_>>().join(" | ") + if limited { "" } else { " | matched | mismatched" }, "---|".repeat(eval_params.len() + if limited { 0 } else { 2 }));
     let start = Instant::now();
-    let mut figures: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
+    // Rows of the table: (task, dataset label, kind, size, algorithm), each trained once per seed.
+    let mut rows: Vec<(Task, String, DataKind, usize, &str)> = Vec::new();
+    let mut runs = Vec::new();
     for &task in &tasks {
         let mut base: Vec<Override> = quick_ov.clone();
         base.extend(overrides.iter().filter(|o| !o.assignment.starts_with("run.task=")).cloned());
         for &kind in &kinds {
-            // One dataset per task and kind (gravity 1.0, seed of the first run), cut to each size.
-            let mut dcfg = args.task_base(task, &base)?;
-            dcfg.run.seed = args.seeds[0];
-            dcfg.run.param = Some(1.0);
-            dcfg.run.runs_dir = exp.path.join("data");
-            let file = exp.path.join("data").join(format!("{}-{kind}.hdf5", task.name()));
-            std::fs::create_dir_all(exp.path.join("data"))?;
-            let collected = collect::collect(&dcfg, kind, Some(&file), &sizes.iter().copied().filter(|&k| k > 0).collect::<Vec<_>>(), device)?;
+            let file = dataset(&exp, task, kind, &args.task_base(task, &base)?, args.seeds[0], &sizes, device)?;
             for &size in &sizes {
-                let path = if size > 0 { collect::subset_path(&collected.file, size) } else { collected.file.clone() };
+                let path = if size > 0 { collect::subset_path(&file, size) } else { file.clone() };
                 let label = format!("{}-{kind}{}", task.name(), if size > 0 { format!("-{size}") } else { String::new() });
                 for &algo in &algos {
-                    // scores[param][seed]
-                    let mut curves: Vec<Vec<f64>> = Vec::new();
-                    let mut scores: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];
-                    let mut returns: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];
                     for &seed in &args.seeds {
                         let mut ov = base.clone();
                         ov.push(Override::flag("seed", "run.seed", seed as i64));
                         ov.push(Override::flag("dataset", "offline.dataset", path.to_string_lossy().as_ref()));
                         ov.push(Override::flag("param", "run.param", 1.0));
                         ov.push(Override::flag("algo", "offline.algo", algo));
-                        let cfg = args.task_base(task, &ov)?;
-                        run::seed_everything(seed);
-                        let dir = exp.child(&format!("{label}/{algo}/seed_{seed}"))?;
-                        std::fs::write(dir.path.join("config.toml"), cfg.to_toml()?)?;
-                        let episodes = cfg.eval.episodes;
-                        let eval_at = |actor: &mut dyn crate::eval::Actor, param: f64| -> Result<f64> {
-                            let mut env = GymEnv::for_task(task, Some(param))?;
-                            Ok(evaluate(&mut env, actor, episodes, seed + 20_000)?.mean)
-                        };
-                        let rets: Vec<f64> = if cfg.offline.algo == crate::offline::OfflineAlgo::Td3bc {
-                            let (td3, _) = crate::offline::train_td3bc(&cfg, &dir, device)?;
-                            curves.push(stream_series(&dir.path, "eval", "eval_return_mean")?);
-                            eval_params.iter().map(|&p| eval_at(&mut crate::rl::td3bc::Td3BcActor(&td3), p)).collect::<Result<_>>()?
-                        } else {
-                            let res = crate::offline::train(&cfg, dir, false, device)?;
-                            curves.push(stream_series(&res.run.path, "epoch", "real_return_mean")?);
-                            eval_params.iter().map(|&p| eval_at(&mut ContextActor::new(&res.sac, task, device), p)).collect::<Result<_>>()?
-                        };
-                        for (i, r) in rets.iter().enumerate() {
-                            returns[i].push(*r);
-                            scores[i].push(crate::datasets::normalized_score(task.name(), *r).unwrap_or(f64::NAN));
-                        }
-                        eprintln!("{name} {label} {algo} seed {seed}: returns {rets:?} ({:.0} s so far)", start.elapsed().as_secs_f64());
+                        runs.push(TrainJob { label: format!("{name} {label} {algo} seed {seed}"), cfg: args.task_base(task, &ov)?, dir: exp.path.join(&label).join(algo).join(format!("seed_{seed}")) });
                     }
-                    if !curves.is_empty() {
-                        let every = args.task_base(task, &base)?.offline.eval_every.max(1);
-                        let y = mean_over(&curves);
-                        figures.entry(label.clone()).or_insert_with(Vec::new).push(json!({"label": algo, "x": (1..=y.len()).map(|i| i * every).collect::<Vec<_>>(), "y": y}));
-                    }
-                    let mut cells = Vec::new();
-                    for (i, &p) in eval_params.iter().enumerate() {
-                        let (m, sd) = mean_std(&scores[i]);
-                        cells.push(format!("{m:.1} ± {sd:.1}"));
-                        csv += &format!("{},{kind},{size},{algo},{p},{m},{sd},{},{}\n", task.name(), mean_std(&returns[i]).0, args.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(";"));
-                    }
-                    if !limited {
-                        let per_seed = |keep: &dyn Fn(f64) -> bool| -> Vec<f64> {
-                            (0..args.seeds.len()).map(|k| { let v: Vec<f64> = eval_params.iter().enumerate().filter(|(_, p)| keep(**p)).map(|(i, _)| scores[i][k]).collect(); v.iter().sum::<f64>() / v.len().max(1) as f64 }).collect()
-                        };
-                        let (mm, ms) = mean_std(&per_seed(&|p| (p - 1.0).abs() < 1e-9));
-                        let (xm, xs) = mean_std(&per_seed(&|p| (p - 1.0).abs() >= 1e-9));
-                        cells.push(format!("{mm:.1} ± {ms:.1}"));
-                        cells.push(format!("{xm:.1} ± {xs:.1}"));
-                    }
-                    md += &format!("| {label} | {algo} | {} |\n", cells.join(" | "));
+                    rows.push((task, label.clone(), kind, size, algo));
                 }
             }
         }
+    }
+    run_jobs(&runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, config.run.threads, args.jobs)?;
+    let mut figures: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
+    let mut finished = runs.iter();
+    for (task, label, kind, size, algo) in rows {
+        // scores[param][seed]
+        let mut curves: Vec<Vec<f64>> = Vec::new();
+        let mut scores: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];
+        let mut returns: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];
+        let mut every = 1;
+        for &seed in &args.seeds {
+            let run = finished.next().expect("one run per row and seed");
+            every = run.cfg.offline.eval_every.max(1);
+            let episodes = run.cfg.eval.episodes;
+            let eval_at = |actor: &mut dyn crate::eval::Actor, param: f64| -> Result<f64> {
+                let mut env = GymEnv::for_task(task, Some(param))?;
+                Ok(evaluate(&mut env, actor, episodes, seed + 20_000)?.mean)
+            };
+            let rets: Vec<f64> = if run.cfg.offline.algo == crate::offline::OfflineAlgo::Td3bc {
+                let td3 = crate::offline::load_td3bc(&run.cfg, &run.dir, device)?;
+                curves.push(stream_series(&run.dir, "eval", "eval_return_mean")?);
+                eval_params.iter().map(|&p| eval_at(&mut crate::rl::td3bc::Td3BcActor(&td3), p)).collect::<Result<_>>()?
+            } else {
+                let sac = rehearsal::load_policy(&run.cfg, &run.dir, device)?;
+                curves.push(stream_series(&run.dir, "epoch", "real_return_mean")?);
+                eval_params.iter().map(|&p| eval_at(&mut ContextActor::new(&sac, task, device), p)).collect::<Result<_>>()?
+            };
+            for (i, r) in rets.iter().enumerate() {
+                returns[i].push(*r);
+                scores[i].push(crate::datasets::normalized_score(task.name(), *r).unwrap_or(f64::NAN));
+            }
+            eprintln!("{}: returns {rets:?}", run.label);
+        }
+        let y = mean_over(&curves);
+        figures.entry(label.clone()).or_default().push(json!({"label": algo, "x": (1..=y.len()).map(|i| i * every).collect::<Vec<_>>(), "y": y}));
+        let mut cells = Vec::new();
+        for (i, &p) in eval_params.iter().enumerate() {
+            let (m, sd) = mean_std(&scores[i]);
+            cells.push(format!("{m:.1} ± {sd:.1}"));
+            csv += &format!("{},{kind},{size},{algo},{p},{m},{sd},{},{}\n", task.name(), mean_std(&returns[i]).0, args.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(";"));
+        }
+        if !limited {
+            let per_seed = |keep: &dyn Fn(f64) -> bool| -> Vec<f64> {
+                (0..args.seeds.len()).map(|k| { let v: Vec<f64> = eval_params.iter().enumerate().filter(|(_, p)| keep(**p)).map(|(i, _)| scores[i][k]).collect(); v.iter().sum::<f64>() / v.len().max(1) as f64 }).collect()
+            };
+            let (mm, ms) = mean_std(&per_seed(&|p| (p - 1.0).abs() < 1e-9));
+            let (xm, xs) = mean_std(&per_seed(&|p| (p - 1.0).abs() >= 1e-9));
+            cells.push(format!("{mm:.1} ± {ms:.1}"));
+            cells.push(format!("{xm:.1} ± {xs:.1}"));
+        }
+        md += &format!("| {label} | {algo} | {} |\n", cells.join(" | "));
     }
     let first = args.task_base(tasks[0], &quick_ov)?;
     let md = format!(

@@ -148,10 +148,15 @@ enum Command {
         /// limited-data / mismatch: only these algorithms (redm-o, maple, mopo, td3bc).
         #[arg(long, value_name = "ALGO,...")]
         algos: Option<String>,
-        /// zero-data / ablation: train this many runs at once, each a `redm train` process with
+        /// The paper's tables: train this many runs at once, each a `redm train` process with
         /// `--threads` LibTorch threads (on 2 cores: `--jobs 2 --threads 1`).
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
         jobs: u64,
+        /// Continue the killed experiment in this directory (give the command line that started
+        /// it, --jobs and --threads may change): finished runs are kept, killed runs continue from
+        /// their last checkpoint, the others train again.
+        #[arg(long, value_name = "EXPERIMENT_DIR")]
+        resume: Option<PathBuf>,
     },
     /// The online-SAC expert of one parameter of `experiment zero-data` (its job), trained into
     /// --run-dir with `report.json`.
@@ -546,7 +551,7 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("run directory {}", c.run.path.display());
             Ok(())
         }
-        Command::Experiment { name, seeds, steps, eval_every, quick, from, sizes, kinds, algos, jobs, .. } => {
+        Command::Experiment { name, seeds, steps, eval_every, quick, from, sizes, kinds, algos, jobs, resume, .. } => {
             let seeds = list("--seeds", Some(&seeds))?.unwrap_or_default();
             // With --config the experiment runs that file's task (or --task's) with it.
             let args = redm::experiments::ExperimentArgs {
@@ -561,6 +566,7 @@ fn real_main(cli: Cli) -> Result<()> {
                 kinds: list("--kinds", kinds.as_ref())?,
                 algos: list("--algos", algos.as_ref())?,
                 jobs: jobs as usize,
+                resume,
             };
             redm::experiments::run(&name, &config, &ov, &args, device)
         }

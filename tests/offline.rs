@@ -155,6 +155,20 @@ fn quick_limited_data_experiment_writes_its_table() {
     let rows: Vec<&str> = csv.lines().skip(1).collect();
     assert_eq!(rows.len(), 2, "{csv}");
     assert!(rows[0].starts_with("hopper,random,300,td3bc,") && rows[1].starts_with("hopper,random,300,mopo,"), "{csv}");
+    // `--resume` as if killed before the two runs were marked finished: the data is kept, MOPO
+    // continues from its last checkpoint, TD3+BC (no per-epoch checkpoint) trains again, and the
+    // table is the same.
+    for algo in ["td3bc", "mopo"] {
+        std::fs::remove_file(exp.join(format!("hopper-random-300/{algo}/seed_0/job.json"))).unwrap();
+    }
+    let o = redm(&["experiment", "limited-data", "--task", "hopper", "--quick", "--quiet", "--sizes", "300", "--algos", "td3bc,mopo", "--set", "run.runs_dir=rows", "--resume", exp.to_str().unwrap()], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    for said in ["hopper random data: collected before", "td3bc seed 0: nothing to continue, starts again", "mopo seed 0: resumes from its last checkpoint"] {
+        assert!(text(&o).contains(said), "{said}: {}", text(&o));
+    }
+    assert_eq!(std::fs::read_to_string(exp.join("limited_data.csv")).unwrap(), csv);
+    let o = redm(&["experiment", "mismatch", "--task", "hopper", "--quick", "--quiet", "--resume", exp.to_str().unwrap()], d.path());
+    assert!(!o.status.success() && text(&o).contains("the directory of `experiment-limited-data`"), "{}", text(&o));
 }
 
 /// SIGKILL in the middle of a ReDM-o run, then `--resume`: the run completes with every epoch and

@@ -4,6 +4,7 @@
 
 mod common;
 
+use std::os::unix::process::CommandExt;
 use std::path::Path;
 use std::process::Command;
 
@@ -325,9 +326,10 @@ fn quick_zero_data_experiment_writes_table_and_figures() {
 }
 
 /// `--jobs 2` trains the seeds' runs side by side as separate `redm train` processes: the table
-/// is the one `--jobs 1` writes, and every run directory is a complete `redm train` run.
+/// is the one `--jobs 1` writes, and every run directory is a complete `redm train` run. A killed
+/// experiment continued with `--resume` writes that table too.
 #[test]
-fn zero_data_runs_side_by_side_give_the_table_of_one_at_a_time() {
+fn zero_data_runs_side_by_side_or_resumed_give_the_table_of_one_at_a_time() {
     let d = tempfile::tempdir().unwrap();
     let table = |jobs: &str| {
         let before: Vec<_> = std::fs::read_dir(d.path().join("runs/inverted-pendulum/experiment-zero-data")).map(|r| r.map(|e| e.unwrap().path()).collect()).unwrap_or_default();
@@ -357,6 +359,34 @@ fn zero_data_runs_side_by_side_give_the_table_of_one_at_a_time() {
         .unwrap();
     assert!(!o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("zero-data inverted-pendulum seed ") && text(&o).contains("train.log"), "{}", text(&o));
+
+    // Killed (the experiment and its runs) inside seed 1's second iteration, then `--resume`: the
+    // table is the uninterrupted one, and the killed run logs each iteration once.
+    let args = ["experiment", "zero-data", "--task", "inverted-pendulum", "--quick", "--quiet", "--seeds", "0,1", "--threads", "1", "--set", "run.runs_dir=killed"];
+    let mut child = Command::new(env!("CARGO_BIN_EXE_redm")).args(args).args(["--jobs", "2"]).current_dir(d.path()).process_group(0).spawn().unwrap();
+    let root = d.path().join("killed/inverted-pendulum/experiment-zero-data");
+    let start = std::time::Instant::now();
+    let exp = loop {
+        let exp = std::fs::read_dir(&root).ok().and_then(|mut e| e.next()).map(|e| e.unwrap().path());
+        if let Some(exp) = exp.filter(|e| std::fs::read_to_string(e.join("inverted-pendulum/seed_1/checkpoints/state.json")).is_ok_and(|t| t.contains("\"iterations\": 1"))) {
+            break exp;
+        }
+        assert!(start.elapsed().as_secs() < 300, "no checkpoint of seed 1 after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let seed_1 = exp.join("inverted-pendulum/seed_1");
+    assert!(child.try_wait().unwrap().is_none(), "the experiment finished before it could be killed");
+    assert!(Command::new("kill").args(["-KILL", "--", &format!("-{}", child.id())]).status().unwrap().success());
+    child.wait().unwrap();
+    assert!(!seed_1.join("job.json").exists() && !exp.join("zero_data.csv").exists());
+    let wrong = redm(&[&args[..], &["--resume", exp.to_str().unwrap(), "--set", "redm.e_total=3"]].concat(), d.path());
+    assert!(!wrong.status.success() && text(&wrong).contains("redm.e_total (2, 3)"), "{}", text(&wrong));
+    let o = redm(&[&args[..], &["--resume", exp.to_str().unwrap()]].concat(), d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("seed 1: resumes from its last checkpoint"), "{}", text(&o));
+    assert_eq!(std::fs::read_to_string(exp.join("zero_data.csv")).unwrap(), one);
+    assert_eq!(common::csv_column(&seed_1.join("iteration.csv"), "iteration"), ["1", "2"]);
+    assert!(std::fs::read_to_string(seed_1.join("train.log")).unwrap().contains("resuming"));
 }
 
 /// `final_policy = best-in-candidates` ends the run with the snapshot that scores best on the final
