@@ -369,8 +369,10 @@ struct Job {
     label: String,
     dir: PathBuf,
     args: Vec<std::ffi::OsString>,
-    /// The wall time of an earlier attempt that finished (`--resume`): it is not run again.
-    done: Option<f64>,
+    /// An earlier attempt finished (`--resume`): it is not run again.
+    done: bool,
+    /// It continues a killed attempt from its checkpoint.
+    resumed: bool,
 }
 
 impl Job {
@@ -381,7 +383,7 @@ impl Job {
     /// again in an emptied DIR (it holds nothing that could be continued).
     fn new(label: &str, cfg: &Config, dir: &Path, command: &[&str], resumable: bool) -> Result<Job> {
         let saved = dir.join("config.toml");
-        let mut job = Job { label: label.into(), dir: dir.to_path_buf(), args: command.iter().map(Into::into).collect(), done: None };
+        let mut job = Job { label: label.into(), dir: dir.to_path_buf(), args: command.iter().map(Into::into).collect(), done: false, resumed: false };
         if saved.exists() {
             let mut before = Config::load(Some(&saved), &[])?;
             before.run.threads = cfg.run.threads;
@@ -395,10 +397,9 @@ impl Job {
             if !differ.is_empty() {
                 bail!("{label}: {} was started with another config (keys: {}); resume with the command line that started the experiment", saved.display(), differ.join(", "));
             }
-            let marker = dir.join("job.json");
-            if marker.exists() {
-                let done: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&marker)?).with_context(|| format!("{}: not JSON", marker.display()))?;
-                job.done = Some(done["wall_s"].as_f64().with_context(|| format!("{}: no wall_s", marker.display()))?);
+            if dir.join("job.json").exists() {
+                job_record(dir)?;
+                job.done = true;
                 eprintln!("{label}: finished before, kept ({})", dir.display());
                 return Ok(job);
             }
@@ -406,6 +407,7 @@ impl Job {
                 // `redm train --resume` reads the run's config.toml: the new one runs it where it runs now.
                 std::fs::write(&saved, cfg.to_toml()?)?;
                 job.args.extend(["--resume".into(), dir.into(), "--quiet".into()]);
+                job.resumed = true;
                 eprintln!("{label}: resumes from its last checkpoint ({})", dir.display());
                 return Ok(job);
             }
@@ -428,11 +430,11 @@ impl Job {
 }
 
 /// Runs every job as its own `redm` process, `parallel` at a time (each with its config's
-/// `run.threads`), and returns each one's wall time. A process per job keeps each run exactly
+/// `run.threads`); each finished job's `job.json` ([`job_record`]) has its wall time. A process per job keeps each run exactly
 /// what `redm train` with its config gives alone, whatever runs beside it: LibTorch's random
 /// generator and thread pool belong to the process. After a failed job no new one starts; the
 /// error names the first that failed (finished runs stay on disk).
-fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<Vec<f64>> {
+fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<()> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let exe = std::env::current_exe().context("locating the redm executable")?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -442,34 +444,43 @@ fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<Vec<f64>> {
     }
     let bar = run::progress(jobs.len() as u64, "runs");
     let (next, failed) = (AtomicUsize::new(0), AtomicBool::new(false));
-    let seconds: Vec<std::sync::Mutex<Option<Result<f64>>>> = jobs.iter().map(|_| Default::default()).collect();
+    let first_error: std::sync::Mutex<Option<anyhow::Error>> = Default::default();
     std::thread::scope(|s| {
         for _ in 0..parallel.min(jobs.len()) {
             s.spawn(|| {
                 while !failed.load(Ordering::SeqCst) {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
-                    let done = match job.done {
-                        Some(t) => Ok(t),
-                        None => run_child(&exe, job),
-                    };
-                    match &done {
-                        Ok(t) if job.done.is_none() => bar.suspend(|| eprintln!("{}: done in {t:.0} s ({})", job.label, job.dir.display())),
-                        Ok(_) => {}
-                        Err(_) => failed.store(true, Ordering::SeqCst),
+                    if !job.done {
+                        match run_child(&exe, job) {
+                            Ok(t) => bar.suspend(|| eprintln!("{}: done in {t:.0} s ({})", job.label, job.dir.display())),
+                            Err(e) => {
+                                failed.store(true, Ordering::SeqCst);
+                                first_error.lock().expect("no worker panicked").get_or_insert(e);
+                            }
+                        }
                     }
-                    *seconds[i].lock().expect("no worker panicked") = Some(done);
                     bar.inc(1);
                 }
             });
         }
     });
     bar.finish_and_clear();
-    let seconds: Vec<Option<Result<f64>>> = seconds.into_iter().map(|t| t.into_inner().expect("no worker panicked")).collect();
-    if let Some(Some(Err(e))) = seconds.iter().find(|t| matches!(t, Some(Err(_)))) {
-        bail!("{e:#}");
+    match first_error.into_inner().expect("no worker panicked") {
+        Some(e) => Err(e),
+        None => Ok(()),
     }
-    seconds.into_iter().map(|t| t.expect("no job failed, so every job ran")).collect()
+}
+
+/// A finished job's `job.json`: its label, arguments, wall time (`wall_s`, of its last attempt)
+/// and whether that attempt resumed a killed one.
+fn job_record(dir: &Path) -> Result<serde_json::Value> {
+    let path = dir.join("job.json");
+    let record: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?).with_context(|| format!("{}: not JSON", path.display()))?;
+    if !record["wall_s"].is_number() {
+        bail!("{}: no wall_s (expected the record `redm experiment` writes when a job finishes)", path.display());
+    }
+    Ok(record)
 }
 
 /// One job in a child process; returns its wall time and marks it finished (`job.json`). On
@@ -491,7 +502,7 @@ fn run_child(exe: &Path, job: &Job) -> Result<f64> {
         bail!("{}: `redm {}` failed ({status}); the end of {}:\n{}", job.label, job.args[0].to_string_lossy(), log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
     }
     let wall_s = t0.elapsed().as_secs_f64();
-    write_json(&job.dir.join("job.json"), &json!({"label": job.label, "args": job.args.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>(), "wall_s": wall_s, "finished_utc": chrono::Utc::now().to_rfc3339()}))?;
+    write_json(&job.dir.join("job.json"), &json!({"label": job.label, "args": job.args.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>(), "wall_s": wall_s, "resumed": job.resumed, "finished_utc": chrono::Utc::now().to_rfc3339()}))?;
     Ok(wall_s)
 }
 
@@ -634,10 +645,10 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     for e in &experts {
         jobs.extend(e.job()?);
     }
-    let seconds = run_jobs(&jobs, config.run.threads, args.jobs)?;
+    run_jobs(&jobs, config.run.threads, args.jobs)?;
     let training_wall = start.elapsed().as_secs_f64();
     // Each run's policy and candidates are loaded when its turn comes, not all at once.
-    let mut finished = runs.iter().zip(seconds);
+    let mut finished = runs.iter();
     let mut expert_returns = experts.iter().map(Expert::final_return).collect::<Result<Vec<_>>>()?.into_iter();
     for &task in &tasks {
         let p = task.param();
@@ -646,10 +657,12 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         let mut redm: Vec<Vec<f64>> = vec![vec![]; p.paper_values.len()];
         let (mut err, mut err_rand, mut curves) = (vec![], vec![], vec![]);
         for &seed in &args.seeds {
-            let (job, seconds) = finished.next().expect("one run per task and seed");
+            let job = finished.next().expect("one run per task and seed");
             let run = finished_run(job, device)?;
             let peak = iteration_series(&job.dir, "peak_rss_mib")?.last().copied().unwrap_or(f64::NAN);
-            runs_md += &format!("| {task} | {seed} | {:.0} | {peak:.0} |\n", seconds);
+            let record = job_record(&job.dir)?;
+            let resumed = if record["resumed"] == true { " (resumed: its last attempt)" } else { "" };
+            runs_md += &format!("| {task} | {seed} | {:.0}{resumed} | {peak:.0} |\n", record["wall_s"].as_f64().unwrap_or(f64::NAN));
             for (i, &param) in p.paper_values.iter().enumerate() {
                 redm[i].push(eval_context_policy(&run.sac, task, param, episodes, seed + 20_000, device)?.mean);
             }
@@ -683,7 +696,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     }
     let wall = start.elapsed().as_secs_f64();
     md = format!(
-        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nEach run (`redm train`) and each expert not in the cache (`redm expert`) is a process of its own, {} at a time; the {} runs and {} experts took {training_wall:.0} s. Peak RSS is each run's high-water mark (Linux VmHWM, `peak_rss_mib` of its `iteration.csv`).\n\n{runs_md}",
+        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nEach run (`redm train`) and each expert not in the cache (`redm expert`) is a process of its own, {} at a time; the {} runs and {} experts took {training_wall:.0} s{}. Peak RSS is each run's high-water mark (Linux VmHWM, `peak_rss_mib` of its `iteration.csv`).\n\n{runs_md}",
         args.seeds,
         args.config_source("`configs/<task>.toml`"),
         if args.quick { " (quick settings)" } else { "" },
@@ -691,7 +704,8 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         args.seeds[0],
         args.jobs,
         runs.len(),
-        jobs.len() - runs.len()
+        jobs.len() - runs.len(),
+        if args.resume.is_some() { " in this `--resume`, which kept those finished before" } else { "" }
     );
     std::fs::write(exp.path.join("zero_data.csv"), &csv)?;
     write_summary(&exp.path, &md)?;

@@ -387,6 +387,8 @@ fn zero_data_runs_side_by_side_or_resumed_give_the_table_of_one_at_a_time() {
     assert_eq!(std::fs::read_to_string(exp.join("zero_data.csv")).unwrap(), one);
     assert_eq!(common::csv_column(&seed_1.join("iteration.csv"), "iteration"), ["1", "2"]);
     assert!(std::fs::read_to_string(seed_1.join("train.log")).unwrap().contains("resuming"));
+    let summary = std::fs::read_to_string(exp.join("summary.md")).unwrap();
+    assert!(summary.lines().any(|l| l.starts_with("| inverted-pendulum | 1 | ") && l.contains("(resumed: its last attempt)")), "{summary}");
 }
 
 /// `final_policy = best-in-candidates` ends the run with the snapshot that scores best on the final
