@@ -55,6 +55,8 @@ impl ExperimentArgs {
         if run["algo"] != kind {
             bail!("--resume {}: the directory of `{}` (algo in {}), not of `{kind}`", dir.display(), run["algo"].as_str().unwrap_or("?"), meta.display());
         }
+        let argv: Vec<&str> = run["argv"].as_array().map_or(vec![], |a| a.iter().skip(1).filter_map(|v| v.as_str()).collect());
+        eprintln!("continuing {} (started {} as `redm {}`)", dir.display(), run["started_utc"].as_str().unwrap_or("?"), argv.join(" "));
         Ok(RunDir { path: dir.clone() })
     }
 
@@ -395,7 +397,7 @@ impl Job {
             }
             let differ = before.differences(cfg);
             if !differ.is_empty() {
-                bail!("{label}: {} was started with another config (keys: {}); resume with the command line that started the experiment", saved.display(), differ.join(", "));
+                bail!("{label}: {} was started with another config (keys: {}); resume with the command line that started the experiment (above)", saved.display(), differ.join(", "));
             }
             if dir.join("job.json").exists() {
                 job_record(dir)?;

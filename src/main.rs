@@ -385,9 +385,7 @@ fn real_main(cli: Cli) -> Result<()> {
                     td3bc_holder = redm::offline::load_td3bc(&cfg, &path, device)?;
                     Box::new(redm::rl::td3bc::Td3BcActor(&td3bc_holder))
                 } else {
-                    let mut sac = redm::rehearsal::new_policy(&cfg, device)?;
-                    sac.load(&path.join("checkpoints").join("policy.safetensors"))?;
-                    sac_holder = sac;
+                    sac_holder = redm::rehearsal::load_policy(&cfg, &path, device)?;
                     Box::new(redm::eval::ContextActor::new(&sac_holder, task, device))
                 }
             } else {
