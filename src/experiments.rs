@@ -375,6 +375,16 @@ struct Job {
     done: bool,
     /// It continues a killed attempt from its checkpoint.
     resumed: bool,
+    progress: Progress,
+}
+
+/// Where a running job's progress shows: the last `column` of its metrics CSV `file`, out of
+/// `total` `unit`s.
+struct Progress {
+    file: &'static str,
+    column: &'static str,
+    total: u64,
+    unit: &'static str,
 }
 
 impl Job {
@@ -383,9 +393,9 @@ impl Job {
     /// runs (threads, device, runs_dir, the path naming its dataset); then a finished job is kept, a `resumable` one
     /// (`redm <command> --resume`) continues from its last checkpoint, and any other starts
     /// again in an emptied DIR (it holds nothing that could be continued).
-    fn new(label: &str, cfg: &Config, dir: &Path, command: &[&str], resumable: bool) -> Result<Job> {
+    fn new(label: &str, cfg: &Config, dir: &Path, command: &[&str], resumable: bool, progress: Progress) -> Result<Job> {
         let saved = dir.join("config.toml");
-        let mut job = Job { label: label.into(), dir: dir.to_path_buf(), args: command.iter().map(Into::into).collect(), done: false, resumed: false };
+        let mut job = Job { label: label.into(), dir: dir.to_path_buf(), args: command.iter().map(Into::into).collect(), done: false, resumed: false, progress };
         if saved.exists() {
             let mut before = Config::load(Some(&saved), &[])?;
             before.run.threads = cfg.run.threads;
@@ -426,8 +436,16 @@ impl Job {
 
     /// `redm train` of a run; it resumes unless it is TD3+BC's (which has no per-epoch checkpoint).
     fn train(run: &TrainJob) -> Result<Job> {
-        let td3bc = !run.cfg.offline.dataset.is_empty() && run.cfg.offline.algo == crate::offline::OfflineAlgo::Td3bc;
-        Job::new(&run.label, &run.cfg, &run.dir, &["train"], !td3bc)
+        let o = &run.cfg.offline;
+        let td3bc = !o.dataset.is_empty() && o.algo == crate::offline::OfflineAlgo::Td3bc;
+        let progress = if td3bc {
+            Progress { file: "train.csv", column: "step", total: (o.epochs * o.sac_updates_per_epoch.max(1)) as u64, unit: "updates" }
+        } else if !o.dataset.is_empty() {
+            Progress { file: "epoch.csv", column: "epoch", total: o.epochs as u64, unit: "epochs" }
+        } else {
+            Progress { file: "iteration.csv", column: "iteration", total: run.cfg.redm.e_total as u64, unit: "iterations" }
+        };
+        Job::new(&run.label, &run.cfg, &run.dir, &["train"], !td3bc, progress)
     }
 }
 
@@ -444,7 +462,9 @@ fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<()> {
     if parallel > 1 && parallel * threads > cores {
         eprintln!("warning: --jobs {parallel} x {threads} LibTorch threads on {cores} cores; `--threads {}` avoids oversubscribing them", (cores / parallel).max(1));
     }
-    let bar = run::progress(jobs.len() as u64, "runs");
+    // The overall bar, and above it one per running job.
+    let bars = run::multi_progress();
+    let bar = bars.add(run::progress(jobs.len() as u64, "runs"));
     let (next, failed) = (AtomicUsize::new(0), AtomicBool::new(false));
     let first_error: std::sync::Mutex<Option<anyhow::Error>> = Default::default();
     std::thread::scope(|s| {
@@ -454,8 +474,13 @@ fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<()> {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
                     if !job.done {
-                        match run_child(&exe, job) {
-                            Ok(t) => bar.suspend(|| eprintln!("{}: done in {t:.0} s ({})", job.label, job.dir.display())),
+                        let job_bar = bars.insert_before(&bar, run::progress(job.progress.total, job.progress.unit));
+                        job_bar.set_message(job.label.clone());
+                        let result = run_child(&exe, job, &job_bar);
+                        job_bar.finish_and_clear();
+                        bars.remove(&job_bar);
+                        match result {
+                            Ok(t) => bars.suspend(|| eprintln!("{}: done in {t:.0} s ({})", job.label, job.dir.display())),
                             Err(e) => {
                                 failed.store(true, Ordering::SeqCst);
                                 first_error.lock().expect("no worker panicked").get_or_insert(e);
@@ -485,19 +510,30 @@ fn job_record(dir: &Path) -> Result<serde_json::Value> {
     Ok(record)
 }
 
-/// One job in a child process; returns its wall time and marks it finished (`job.json`). On
-/// failure the error names the job and ends with the last lines of its log.
-fn run_child(exe: &Path, job: &Job) -> Result<f64> {
+/// One job in a child process, its progress on `bar`; returns its wall time and marks it
+/// finished (`job.json`). On failure the error names the job and ends with the last lines of its
+/// log.
+fn run_child(exe: &Path, job: &Job, bar: &indicatif::ProgressBar) -> Result<f64> {
     let t0 = Instant::now();
     let log_path = job.dir.join("train.log");
     // A resumed job's log continues the killed attempt's.
     let log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
-    let status = std::process::Command::new(exe)
+    let mut child = std::process::Command::new(exe)
         .args(&job.args)
         .stdout(log.try_clone()?)
         .stderr(log)
-        .status()
+        .spawn()
         .with_context(|| format!("{}: starting {}", job.label, exe.display()))?;
+    let progress = job.dir.join(job.progress.file);
+    let status = loop {
+        if let Some(status) = child.try_wait().with_context(|| format!("{}: waiting for its process", job.label))? {
+            break status;
+        }
+        if let Some(done) = run::last_csv_value(&progress, job.progress.column) {
+            bar.set_position(done as u64);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(250));
+    };
     if !status.success() {
         let text = std::fs::read_to_string(&log_path).unwrap_or_default();
         let tail: Vec<&str> = text.lines().rev().take(20).collect();
@@ -560,7 +596,8 @@ impl Expert {
     /// The `redm expert` job that trains it (None when cached).
     fn job(&self) -> Result<Option<Job>> {
         let label = format!("expert {} {}", self.cfg.run.task, self.cfg.run.param.unwrap_or(f64::NAN));
-        self.cached.is_none().then(|| Job::new(&label, &self.cfg, &self.dir, &["expert", "--steps", &self.steps.to_string()], false)).transpose()
+        let progress = Progress { file: "episodes.csv", column: "env_step", total: self.steps as u64, unit: "env steps" };
+        self.cached.is_none().then(|| Job::new(&label, &self.cfg, &self.dir, &["expert", "--steps", &self.steps.to_string()], false, progress)).transpose()
     }
 
     /// Its final return: cached, or read from its job's `report.json` (and cached then).

@@ -6,7 +6,7 @@
 
 use crate::config::Config;
 use anyhow::{anyhow, bail, Context, Result};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde_json::{Map, Value};
@@ -34,6 +34,29 @@ pub fn progress(len: u64, what: &str) -> ProgressBar {
     );
     bar.set_prefix(what.to_string());
     bar
+}
+
+/// Bars drawn together, e.g. one per running job under an overall one (add [`progress`] bars);
+/// hidden as those are.
+pub fn multi_progress() -> MultiProgress {
+    MultiProgress::with_draw_target(if QUIET.load(Ordering::Relaxed) { ProgressDrawTarget::hidden() } else { ProgressDrawTarget::stderr() })
+}
+
+/// The last row's value of `column` in the metrics CSV `path` (None while it has no such row),
+/// reading only its header and its end: a running job's progress, polled while it grows.
+pub fn last_csv_value(path: &Path, column: &str) -> Option<f64> {
+    use std::io::{BufRead, Read, Seek, SeekFrom};
+    let mut file = std::io::BufReader::new(File::open(path).ok()?);
+    let mut header = String::new();
+    file.read_line(&mut header).ok()?;
+    let col = header.trim_end().split(',').position(|c| c == column)?;
+    let len = file.get_ref().metadata().ok()?.len();
+    file.seek(SeekFrom::Start(len.saturating_sub(4096).max(header.len() as u64))).ok()?;
+    let mut tail = String::new();
+    file.read_to_string(&mut tail).ok()?;
+    // The last complete line: a line being written has no newline yet.
+    let complete = &tail[..tail.rfind('\n')?];
+    complete.rsplit('\n').next()?.split(',').nth(col)?.parse().ok()
 }
 
 pub fn parse_device(name: &str) -> Result<Device> {
@@ -314,6 +337,22 @@ macro_rules! record {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn last_csv_value_reads_the_last_complete_row() {
+        let d = tempfile::tempdir().unwrap();
+        let path = d.path().join("iteration.csv");
+        assert_eq!(last_csv_value(&path, "iteration"), None, "no file yet");
+        std::fs::write(&path, "iteration,loss\n").unwrap();
+        assert_eq!(last_csv_value(&path, "iteration"), None, "no row yet");
+        // Rows past the 4 KiB the tail reads, and a row still being written.
+        let rows: String = (1..=600).map(|i| format!("{i},{}\n", 0.5 * i as f64)).collect();
+        std::fs::write(&path, format!("iteration,loss\n{rows}601,0.")).unwrap();
+        assert!(std::fs::metadata(&path).unwrap().len() > 4096);
+        assert_eq!(last_csv_value(&path, "iteration"), Some(600.0));
+        assert_eq!(last_csv_value(&path, "loss"), Some(300.0));
+        assert_eq!(last_csv_value(&path, "epoch"), None);
+    }
 
     #[cfg(target_arch = "x86_64")]
     #[test]
