@@ -235,8 +235,8 @@ impl Config {
         out
     }
 
-    /// The `section.key`s where `other` differs from `self`, each as `key (self's value, other's
-    /// value)`; empty when they are equal.
+    /// The `section.key`s where `other` differs from `self`, each as `key: self's value -> other's
+    /// value`; empty when they are equal.
     pub fn differences(&self, other: &Config) -> Vec<String> {
         fn flatten(prefix: &str, v: &serde_json::Value, out: &mut std::collections::BTreeMap<String, String>) {
             match v {
@@ -252,7 +252,7 @@ impl Config {
         let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
         keys.into_iter()
             .filter(|k| a.get(*k) != b.get(*k))
-            .map(|k| format!("{k} ({}, {})", a.get(k).map_or("absent", |v| v), b.get(k).map_or("absent", |v| v)))
+            .map(|k| format!("{k}: {} -> {}", a.get(k).map_or("absent", |v| v), b.get(k).map_or("absent", |v| v)))
             .collect()
     }
 
@@ -451,6 +451,6 @@ mod tests {
         let c = Config::load(None, &[]).unwrap();
         assert!(c.differences(&c.clone()).is_empty());
         let d = Config::load(None, &[Override::set("redm.e_total=3"), Override::set("sac.hidden=[32,32]"), Override::set("run.param=1.5")]).unwrap();
-        assert_eq!(c.differences(&d), [format!("redm.e_total ({}, 3)", c.redm.e_total), "run.param (absent, 1.5)".to_string(), "sac.hidden ([256,256], [32,32])".to_string()]);
+        assert_eq!(c.differences(&d), [format!("redm.e_total: {} -> 3", c.redm.e_total), "run.param: absent -> 1.5".to_string(), "sac.hidden: [256,256] -> [32,32]".to_string()]);
     }
 }

@@ -48,16 +48,23 @@ impl ExperimentArgs {
     /// The experiment's directory: a new one, or with `--resume` the killed one, which must be a
     /// `kind` directory.
     fn dir(&self, config: &Config, kind: &str) -> Result<RunDir> {
-        let Some(dir) = &self.resume else { return RunDir::create(config, kind) };
+        let exp = match &self.resume {
+            None => RunDir::create(config, kind)?,
+            Some(dir) => Self::resumed(dir, kind)?,
+        };
+        lock(&exp.path)?;
+        Ok(exp)
+    }
+
+    fn resumed(dir: &Path, kind: &str) -> Result<RunDir> {
         let meta = dir.join("run.json");
-        let text = std::fs::read_to_string(&meta).with_context(|| format!("--resume {}: reading {} (expected the directory of a `redm experiment`)", dir.display(), meta.display()))?;
-        let run: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("--resume: {} is not JSON", meta.display()))?;
+        let run = read_json(&meta).with_context(|| format!("--resume {}: expected the directory of a `redm experiment`", dir.display()))?;
         if run["algo"] != kind {
             bail!("--resume {}: the directory of `{}` (algo in {}), not of `{kind}`", dir.display(), run["algo"].as_str().unwrap_or("?"), meta.display());
         }
         let argv: Vec<&str> = run["argv"].as_array().map_or(vec![], |a| a.iter().skip(1).filter_map(|v| v.as_str()).collect());
         eprintln!("continuing {} (started {} as `redm {}`)", dir.display(), run["started_utc"].as_str().unwrap_or("?"), argv.join(" "));
-        Ok(RunDir { path: dir.clone() })
+        Ok(RunDir { path: dir.to_path_buf() })
     }
 
     /// Where the configs come from, for the summaries.
@@ -77,6 +84,20 @@ impl ExperimentArgs {
             None => Config::shipped(task, overrides),
         }
     }
+}
+
+/// Holds an exclusive lock on `dir/.lock` until this process exits, so that no two `redm
+/// experiment` processes (say, two `--resume`s) run one experiment's jobs at once.
+fn lock(dir: &Path) -> Result<()> {
+    use std::os::fd::AsRawFd;
+    let path = dir.join(".lock");
+    let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        bail!("{}: another `redm experiment` is running this experiment (it holds the lock {})", dir.display(), path.display());
+    }
+    // Held until the process exits (the descriptor is closed on exec: jobs do not inherit it).
+    std::mem::forget(file);
+    Ok(())
 }
 
 pub const NAMES: &[&str] = &["sac-online", "ppo-online", "dynamics-fit", "zero-data", "ablation", "limited-data", "mismatch", "finetune"];
@@ -365,17 +386,29 @@ struct FinishedRun {
 }
 
 /// One child process of an experiment: what it is called, its directory (its config is
-/// `DIR/config.toml`, its output goes to `DIR/train.log`, `DIR/job.json` marks it finished) and
-/// the `redm` arguments it runs.
+/// `DIR/config.toml`, its output goes to `DIR/train.log`, `DIR/job.json` marks it finished), the
+/// `redm` command it runs and how it starts.
 struct Job {
     label: String,
     dir: PathBuf,
-    args: Vec<std::ffi::OsString>,
-    /// An earlier attempt finished (`--resume`): it is not run again.
-    done: bool,
-    /// It continues a killed attempt from its checkpoint.
-    resumed: bool,
+    command: Vec<std::ffi::OsString>,
+    /// Its resolved config (`DIR/config.toml`) and where it runs.
+    config: String,
+    threads: usize,
+    device: String,
+    start: Start,
     progress: Progress,
+}
+
+/// What a job's process does when its turn comes.
+#[derive(Clone, Copy, PartialEq)]
+enum Start {
+    /// Finished before (`--resume`): not run again.
+    Done,
+    /// `redm <command> --resume DIR`: continues a killed attempt from its last checkpoint.
+    Resume,
+    /// `redm <command> --config DIR/config.toml --run-dir DIR` in a new (or emptied) DIR.
+    Fresh,
 }
 
 /// Where a running job's progress shows: the last `column` of its metrics CSV `file`, out of
@@ -387,51 +420,71 @@ struct Progress {
     unit: &'static str,
 }
 
+/// Refuses to continue `label` in `dir` when `dir/config.toml` (written when it started) differs
+/// from `cfg` other than in where it runs (threads, device, runs_dir, or a dataset path naming the
+/// same file from another working directory), naming the keys.
+fn check_saved_config(label: &str, dir: &Path, cfg: &Config) -> Result<()> {
+    let saved = dir.join("config.toml");
+    let mut before = Config::load(Some(&saved), &[])?;
+    before.run.threads = cfg.run.threads;
+    before.run.device.clone_from(&cfg.run.device);
+    before.run.runs_dir.clone_from(&cfg.run.runs_dir);
+    if std::fs::canonicalize(&before.offline.dataset).ok().is_some_and(|p| std::fs::canonicalize(&cfg.offline.dataset).is_ok_and(|q| p == q)) {
+        before.offline.dataset.clone_from(&cfg.offline.dataset);
+    }
+    let differ = before.differences(cfg);
+    if !differ.is_empty() {
+        bail!("{label}: {} was started with another config (key: saved -> now; {}); resume with the command line that started the experiment (above), from the same working directory", saved.display(), differ.join(", "));
+    }
+    Ok(())
+}
+
+/// Removes `dir` with what is in it, if it exists.
+fn empty_dir(dir: &Path) -> Result<()> {
+    match std::fs::remove_dir_all(dir) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e).with_context(|| format!("emptying {}", dir.display())),
+        _ => Ok(()),
+    }
+}
+
 impl Job {
-    /// The job `redm <command> --config DIR/config.toml --run-dir DIR` of `cfg`. Where DIR exists
-    /// (only under `--resume`), it must have been started with the same config, up to where it
-    /// runs (threads, device, runs_dir, the path naming its dataset); then a finished job is kept, a `resumable` one
-    /// (`redm <command> --resume`) continues from its last checkpoint, and any other starts
-    /// again in an emptied DIR (it holds nothing that could be continued).
+    /// The job `redm <command>` of `cfg` in `dir`. Where `dir/config.toml` exists (only under
+    /// `--resume`) it must hold the same config ([`check_saved_config`]); then a finished job is
+    /// kept, a `resumable` one with a checkpoint continues from it, and any other starts again in
+    /// an emptied DIR (a TD3+BC run or an expert has no checkpoint to continue from). Nothing is
+    /// written or removed before the job's turn: every job of a table is checked first.
     fn new(label: &str, cfg: &Config, dir: &Path, command: &[&str], resumable: bool, progress: Progress) -> Result<Job> {
-        let saved = dir.join("config.toml");
-        let mut job = Job { label: label.into(), dir: dir.to_path_buf(), args: command.iter().map(Into::into).collect(), done: false, resumed: false, progress };
-        if saved.exists() {
-            let mut before = Config::load(Some(&saved), &[])?;
-            before.run.threads = cfg.run.threads;
-            before.run.device.clone_from(&cfg.run.device);
-            before.run.runs_dir.clone_from(&cfg.run.runs_dir);
-            // The experiment's data, named from wherever `--resume` names the experiment.
-            if std::fs::canonicalize(&before.offline.dataset).ok().is_some_and(|p| std::fs::canonicalize(&cfg.offline.dataset).is_ok_and(|q| p == q)) {
-                before.offline.dataset.clone_from(&cfg.offline.dataset);
-            }
-            let differ = before.differences(cfg);
-            if !differ.is_empty() {
-                bail!("{label}: {} was started with another config (keys: {}); resume with the command line that started the experiment (above)", saved.display(), differ.join(", "));
-            }
+        let mut job = Job { label: label.into(), dir: dir.to_path_buf(), command: command.iter().map(Into::into).collect(), config: cfg.to_toml()?, threads: cfg.run.threads, device: cfg.run.device.clone(), start: Start::Fresh, progress };
+        if dir.join("config.toml").exists() {
+            check_saved_config(label, dir, cfg)?;
             if dir.join("job.json").exists() {
                 job_record(dir)?;
-                job.done = true;
+                job.start = Start::Done;
                 eprintln!("{label}: finished before, kept ({})", dir.display());
-                return Ok(job);
-            }
-            if resumable && dir.join("checkpoints").join("state.json").exists() {
-                // `redm train --resume` reads the run's config.toml: the new one runs it where it runs now.
-                std::fs::write(&saved, cfg.to_toml()?)?;
-                job.args.extend(["--resume".into(), dir.into(), "--quiet".into()]);
-                job.resumed = true;
+            } else if resumable && dir.join("checkpoints").join("state.json").exists() {
+                job.start = Start::Resume;
                 eprintln!("{label}: resumes from its last checkpoint ({})", dir.display());
-                return Ok(job);
-            }
-            if dir.join("train.log").exists() {
+            } else if dir.join("train.log").exists() {
                 eprintln!("{label}: nothing to continue, starts again ({})", dir.display());
             }
-            std::fs::remove_dir_all(dir).with_context(|| format!("emptying {}", dir.display()))?;
         }
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        std::fs::write(&saved, cfg.to_toml()?)?;
-        job.args.extend(["--config".into(), saved.into(), "--run-dir".into(), dir.into(), "--quiet".into()]);
         Ok(job)
+    }
+
+    /// Prepares DIR for the job's process and returns that process's `redm` arguments.
+    fn prepare(&self) -> Result<Vec<std::ffi::OsString>> {
+        let saved = self.dir.join("config.toml");
+        let mut args = self.command.clone();
+        if self.start == Start::Resume {
+            // `redm train --resume` reads the run's config.toml: the new one runs it where it runs now.
+            args.extend(["--resume".into(), self.dir.clone().into(), "--quiet".into()]);
+        } else {
+            empty_dir(&self.dir)?;
+            std::fs::create_dir_all(&self.dir).with_context(|| format!("creating {}", self.dir.display()))?;
+            args.extend(["--config".into(), saved.clone().into(), "--run-dir".into(), self.dir.clone().into(), "--quiet".into()]);
+        }
+        crate::checkpoint::write_atomic(&saved, self.config.as_bytes())?;
+        Ok(args)
     }
 
     /// `redm train` of a run; it resumes unless it is TD3+BC's (which has no per-epoch checkpoint).
@@ -473,7 +526,7 @@ fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<()> {
                 while !failed.load(Ordering::SeqCst) {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
-                    if !job.done {
+                    if job.start != Start::Done {
                         let job_bar = bars.insert_before(&bar, run::progress(job.progress.total, job.progress.unit));
                         job_bar.set_message(job.label.clone());
                         let result = run_child(&exe, job, &job_bar);
@@ -503,44 +556,75 @@ fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<()> {
 /// and whether that attempt resumed a killed one.
 fn job_record(dir: &Path) -> Result<serde_json::Value> {
     let path = dir.join("job.json");
-    let record: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?).with_context(|| format!("{}: not JSON", path.display()))?;
+    let record = read_json(&path)?;
     if !record["wall_s"].is_number() {
         bail!("{}: no wall_s (expected the record `redm experiment` writes when a job finishes)", path.display());
     }
     Ok(record)
 }
 
+/// Trains `runs`, each a `redm train` job ([`run_jobs`]).
+fn train_all(runs: &[TrainJob], threads: usize, parallel: usize) -> Result<()> {
+    run_jobs(&runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, threads, parallel)
+}
+
 /// One job in a child process, its progress on `bar`; returns its wall time and marks it
-/// finished (`job.json`). On failure the error names the job and ends with the last lines of its
-/// log.
+/// finished (`job.json`, with where this attempt ran). On failure the error names the job and
+/// ends with the last lines of its log.
 fn run_child(exe: &Path, job: &Job, bar: &indicatif::ProgressBar) -> Result<f64> {
     let t0 = Instant::now();
+    let args = job.prepare()?;
     let log_path = job.dir.join("train.log");
     // A resumed job's log continues the killed attempt's.
     let log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
-    let mut child = std::process::Command::new(exe)
-        .args(&job.args)
-        .stdout(log.try_clone()?)
-        .stderr(log)
-        .spawn()
-        .with_context(|| format!("{}: starting {}", job.label, exe.display()))?;
+    let mut command = std::process::Command::new(exe);
+    command.args(&args).stdout(log.try_clone()?).stderr(log);
+    // The job dies with the thread that waits for it (the experiment's): an orphan would go on
+    // writing into a directory that a `--resume` hands to a new process.
+    #[cfg(target_os = "linux")]
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        command.pre_exec(|| if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) == 0 { Ok(()) } else { Err(std::io::Error::last_os_error()) });
+    }
+    let mut child = command.spawn().with_context(|| format!("{}: starting {}", job.label, exe.display()))?;
     let progress = job.dir.join(job.progress.file);
+    let mut seen = false;
     let status = loop {
-        if let Some(status) = child.try_wait().with_context(|| format!("{}: waiting for its process", job.label))? {
-            break status;
+        match child.try_wait() {
+            Ok(Some(status)) => break status,
+            Ok(None) => {}
+            Err(e) => {
+                let _ = child.kill();
+                return Err(e).with_context(|| format!("{}: waiting for its process", job.label));
+            }
         }
         if let Some(done) = run::last_csv_value(&progress, job.progress.column) {
             bar.set_position(done as u64);
+            // A resumed job starts part-way: its rate counts from here.
+            if !seen {
+                bar.reset_eta();
+                seen = true;
+            }
         }
         std::thread::sleep(std::time::Duration::from_millis(250));
     };
     if !status.success() {
         let text = std::fs::read_to_string(&log_path).unwrap_or_default();
         let tail: Vec<&str> = text.lines().rev().take(20).collect();
-        bail!("{}: `redm {}` failed ({status}); the end of {}:\n{}", job.label, job.args[0].to_string_lossy(), log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
+        bail!("{}: `redm {}` failed ({status}); the end of {}:\n{}", job.label, args[0].to_string_lossy(), log_path.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
     }
     let wall_s = t0.elapsed().as_secs_f64();
-    write_json(&job.dir.join("job.json"), &json!({"label": job.label, "args": job.args.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>(), "wall_s": wall_s, "resumed": job.resumed, "finished_utc": chrono::Utc::now().to_rfc3339()}))?;
+    let record = json!({
+        "label": job.label,
+        "args": args.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>(),
+        "wall_s": wall_s,
+        "resumed": job.start == Start::Resume,
+        "threads": job.threads,
+        "device": job.device,
+        "redm": env!("CARGO_PKG_VERSION"),
+        "finished_utc": chrono::Utc::now().to_rfc3339(),
+    });
+    write_json(&job.dir.join("job.json"), &record)?;
     Ok(wall_s)
 }
 
@@ -606,7 +690,7 @@ impl Expert {
             return Ok(r);
         }
         let path = self.dir.join("report.json");
-        let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
+        let report = read_json(&path)?;
         let r = report["final_eval_mean"].as_f64().with_context(|| format!("{}: no final_eval_mean", path.display()))?;
         let dir = self.file.parent().expect("a cache entry has a folder");
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -634,10 +718,11 @@ fn eval_random(task: Task, param: f64, episodes: usize, seed: u64) -> Result<Eva
 
 /// One metric of a run's `stream` records in metrics.jsonl (records without it are skipped).
 fn stream_series(dir: &Path, stream: &str, key: &str) -> Result<Vec<f64>> {
-    let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
+    let path = dir.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let mut out = Vec::new();
-    for line in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(line)?;
+    for (i, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))?;
         if v["stream"] == stream && !v[key].is_null() {
             out.push(v[key].as_f64().unwrap_or(f64::NAN));
         }
@@ -781,7 +866,7 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
             jobs.push(TrainJob { label: format!("ablation {name} seed {seed}"), cfg: task_config(task, &ov, args, seed)?, dir: exp.path.join(name).join(format!("seed_{seed}")) });
         }
     }
-    run_jobs(&jobs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, config.run.threads, args.jobs)?;
+    train_all(&jobs, config.run.threads, args.jobs)?;
     let mut finished = jobs.iter();
     for name in names {
         let (mut finals, mut in_models, mut real_short) = (vec![], vec![], vec![]);
@@ -853,34 +938,57 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     let mut results: Vec<Vec<Vec<Vec<crate::finetune::FinetunePoint>>>> = vec![vec![vec![]; methods.len()]; params.len()];
     let start = Instant::now();
     // The rehearsed policies: `--from`'s, or a run per seed.
+    let runs: Vec<TrainJob> = match &args.from {
+        Some(_) => vec![],
+        None => args.seeds.iter().map(|&seed| Ok(TrainJob { label: format!("finetune {task} rehearsal seed {seed}"), cfg: task_config(task, overrides, args, seed)?, dir: exp.path.join("rehearsal").join(format!("seed_{seed}")) })).collect::<Result<_>>()?,
+    };
     let rehearsed: Vec<(Config, PathBuf)> = match &args.from {
         Some(dir) => vec![(Config::load(Some(&dir.join("config.toml")), &[])?, dir.clone()); args.seeds.len()],
-        None => {
-            let runs = args.seeds.iter().map(|&seed| Ok(TrainJob { label: format!("finetune {task} rehearsal seed {seed}"), cfg: task_config(task, overrides, args, seed)?, dir: exp.path.join("rehearsal").join(format!("seed_{seed}")) })).collect::<Result<Vec<_>>>()?;
-            run_jobs(&runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, config.run.threads, args.jobs)?;
-            runs.into_iter().map(|r| (r.cfg, r.dir)).collect()
-        }
+        None => runs.iter().map(|r| (r.cfg.clone(), r.dir.clone())).collect(),
     };
+    // Every fine-tuning run, checked before anything trains; one that finished before
+    // (`--resume`: its job.json holds its points) is kept.
+    let mut tunes = Vec::new();
     for (&seed, (rehearsed_cfg, rehearsed_dir)) in args.seeds.iter().zip(&rehearsed) {
         for (i, &param) in params.iter().enumerate() {
-            for (j, method) in methods.iter().enumerate() {
+            for (j, &method) in methods.iter().enumerate() {
                 let mut ov = ft_ov.clone();
                 ov.push(Override::flag("param", "run.param", param));
                 ov.push(Override::flag("seed", "run.seed", seed as i64));
                 let cfg = Config::from_toml(&rehearsed_cfg.to_toml()?, "the rehearsed run's config", &ov)?;
-                run::seed_everything(seed);
-                let mut sac = if *method == "redm" { rehearsal::load_policy(&cfg, rehearsed_dir, device)? } else { rehearsal::new_policy(&cfg, device)? };
-                // Short runs: a resumed experiment does them again from the start.
+                let label = format!("finetune {task} {}={param} {method} seed {seed}", p.name);
                 let name = format!("{}_{param}/{method}/seed_{seed}", p.name);
-                if exp.path.join(&name).exists() {
-                    std::fs::remove_dir_all(exp.path.join(&name)).with_context(|| format!("emptying {}", exp.path.join(&name).display()))?;
+                let dir = exp.path.join(&name);
+                let mut kept = None;
+                if dir.join("config.toml").exists() {
+                    check_saved_config(&label, &dir, &cfg)?;
+                    if dir.join("job.json").exists() {
+                        kept = Some(serde_json::from_value::<Vec<crate::finetune::FinetunePoint>>(job_record(&dir)?["points"].clone()).with_context(|| format!("{}: no points", dir.join("job.json").display()))?);
+                        eprintln!("{label}: finished before, kept ({})", dir.display());
+                    }
                 }
-                let dir = exp.child(&name)?;
-                let points = crate::finetune::finetune(&cfg, &mut sac, None, &dir, device)?;
-                eprintln!("finetune {task} {}={param} {method} seed {seed}: {:?} ({:.0} s so far)", p.name, points.iter().map(|q| q.return_mean).collect::<Vec<_>>(), start.elapsed().as_secs_f64());
-                results[i][j].push(points);
+                tunes.push((seed, i, j, label, cfg, name, rehearsed_dir, kept));
             }
         }
+    }
+    train_all(&runs, config.run.threads, args.jobs)?;
+    for (seed, i, j, label, cfg, name, rehearsed_dir, kept) in tunes {
+        let points = match kept {
+            Some(points) => points,
+            None => {
+                let t0 = Instant::now();
+                empty_dir(&exp.path.join(&name))?;
+                let run = exp.child(&name)?;
+                crate::checkpoint::write_atomic(&run.path.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+                run::seed_everything(seed);
+                let mut sac = if methods[j] == "redm" { rehearsal::load_policy(&cfg, rehearsed_dir, device)? } else { rehearsal::new_policy(&cfg, device)? };
+                let points = crate::finetune::finetune(&cfg, &mut sac, None, &run, device)?;
+                write_json(&run.path.join("job.json"), &json!({"label": label, "points": points, "wall_s": t0.elapsed().as_secs_f64(), "threads": cfg.run.threads, "finished_utc": chrono::Utc::now().to_rfc3339()}))?;
+                points
+            }
+        };
+        eprintln!("{label}: {:?} ({:.0} s so far)", points.iter().map(|q| q.return_mean).collect::<Vec<_>>(), start.elapsed().as_secs_f64());
+        results[i][j].push(points);
     }
     let eval_at: Vec<usize> = results[0][0][0].iter().map(|q| q.episodes).collect();
     let mut md = format!("| {} | method | {} |\n|---|---|{}\n", p.name, eval_at.iter().map(|e| format!("after {e} episodes")).collect::<Vec<_>>().join(" | "), "---|".repeat(eval_at.len()));
@@ -917,16 +1025,29 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     Ok(())
 }
 
-/// The `kind` dataset of `task` for an offline table: collected by `redm collect` at gravity 1.0
-/// with `seed` into `<exp>/data/<task>-<kind>.hdf5`, with a subset per nonzero entry of `sizes`.
-/// `<exp>/data/<task>-<kind>.json` marks it complete, so a resumed experiment collects only
-/// what it lacks.
+/// The `kind` dataset of `task` for an offline table: collected as `redm collect` does (from
+/// `seed_everything(seed)`, at gravity 1.0) into `<exp>/data/<task>-<kind>.hdf5`, with a subset
+/// per nonzero entry of `sizes`. `<exp>/data/<task>-<kind>.json` marks it complete with its seed
+/// and `collect` settings: a resumed table reuses it (refusing other settings) and cuts from it
+/// only the subsets it lacks, so every run of a table trains on the same file.
 fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, seed: u64, sizes: &[usize], device: Device) -> Result<PathBuf> {
     let data = exp.path.join("data");
     let file = data.join(format!("{}-{kind}.hdf5", task.name()));
     let marker = data.join(format!("{}-{kind}.json", task.name()));
     let subsets: Vec<usize> = sizes.iter().copied().filter(|&k| k > 0).collect();
-    if marker.exists() && subsets.iter().all(|&k| crate::collect::subset_path(&file, k).exists()) {
+    let settings = json!({"seed": seed, "param": 1.0, "collect": base.collect});
+    if marker.exists() && file.exists() {
+        let record = read_json(&marker)?;
+        if record["settings"] != settings {
+            bail!("{}: {} was collected with {} but this table asks for {}; resume with the command line that started the experiment (above)", file.display(), marker.display(), record["settings"], settings);
+        }
+        let missing: Vec<usize> = subsets.iter().copied().filter(|&k| !crate::collect::subset_path(&file, k).exists()).collect();
+        if !missing.is_empty() {
+            let all = crate::datasets::load(&file, task)?;
+            for k in missing {
+                crate::datasets::write_d4rl(&crate::collect::subset_path(&file, k), &all.subset(k, seed)?)?;
+            }
+        }
         eprintln!("{task} {kind} data: collected before ({})", file.display());
         return Ok(file);
     }
@@ -935,9 +1056,16 @@ fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, 
     cfg.run.param = Some(1.0);
     cfg.run.runs_dir.clone_from(&data);
     std::fs::create_dir_all(&data).with_context(|| format!("creating {}", data.display()))?;
+    run::seed_everything(seed);
     let collected = crate::collect::collect(&cfg, kind, Some(&file), &subsets, device)?;
-    write_json(&marker, &json!({"file": collected.file, "subsets": collected.subsets, "collected_in": collected.run.path}))?;
+    write_json(&marker, &json!({"file": collected.file, "subsets": collected.subsets, "settings": settings, "collected_in": collected.run.path}))?;
     Ok(collected.file)
+}
+
+/// A JSON file, or an error naming it.
+fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
 }
 
 /// The offline tables of paper Section 4.3, one mechanism for both:
@@ -999,7 +1127,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
             }
         }
     }
-    run_jobs(&runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, config.run.threads, args.jobs)?;
+    train_all(&runs, config.run.threads, args.jobs)?;
     let mut figures: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
     let mut finished = runs.iter();
     for (task, label, kind, size, algo) in rows {

@@ -40,7 +40,7 @@ impl Default for FinetuneConfig {
 }
 
 /// One evaluation during fine-tuning.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct FinetunePoint {
     pub episodes: usize,
     pub env_steps: usize,

@@ -158,14 +158,24 @@ fn quick_limited_data_experiment_writes_its_table() {
     // `--resume` as if killed before the two runs were marked finished: the data is kept, MOPO
     // continues from its last checkpoint, TD3+BC (no per-epoch checkpoint) trains again, and the
     // table is the same.
+    let rows_args = ["experiment", "limited-data", "--task", "hopper", "--quick", "--quiet", "--sizes", "300", "--algos", "td3bc,mopo", "--set", "run.runs_dir=rows", "--resume", exp.to_str().unwrap()];
     for algo in ["td3bc", "mopo"] {
         std::fs::remove_file(exp.join(format!("hopper-random-300/{algo}/seed_0/job.json"))).unwrap();
     }
-    let o = redm(&["experiment", "limited-data", "--task", "hopper", "--quick", "--quiet", "--sizes", "300", "--algos", "td3bc,mopo", "--set", "run.runs_dir=rows", "--resume", exp.to_str().unwrap()], d.path());
+    let o = redm(&rows_args, d.path());
     assert!(o.status.success(), "{}", text(&o));
     for said in ["hopper random data: collected before", "td3bc seed 0: nothing to continue, starts again", "mopo seed 0: resumes from its last checkpoint"] {
         assert!(text(&o).contains(said), "{said}: {}", text(&o));
     }
+    assert_eq!(std::fs::read_to_string(exp.join("limited_data.csv")).unwrap(), csv);
+    // A finished run is kept as it is; a resumed one runs with the threads asked for now.
+    let td3bc_record = std::fs::read_to_string(exp.join("hopper-random-300/td3bc/seed_0/job.json")).unwrap();
+    std::fs::remove_file(exp.join("hopper-random-300/mopo/seed_0/job.json")).unwrap();
+    let o = redm(&[&rows_args[..], &["--threads", "1"]].concat(), d.path());
+    assert!(o.status.success() && text(&o).contains("td3bc seed 0: finished before, kept"), "{}", text(&o));
+    assert_eq!(std::fs::read_to_string(exp.join("hopper-random-300/td3bc/seed_0/job.json")).unwrap(), td3bc_record);
+    assert!(std::fs::read_to_string(exp.join("hopper-random-300/mopo/seed_0/config.toml")).unwrap().contains("threads = 1"));
+    assert!(std::fs::read_to_string(exp.join("hopper-random-300/mopo/seed_0/job.json")).unwrap().contains("\"threads\": 1"));
     assert_eq!(std::fs::read_to_string(exp.join("limited_data.csv")).unwrap(), csv);
     let o = redm(&["experiment", "mismatch", "--task", "hopper", "--quick", "--quiet", "--resume", exp.to_str().unwrap()], d.path());
     assert!(!o.status.success() && text(&o).contains("the directory of `experiment-limited-data`"), "{}", text(&o));

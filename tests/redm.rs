@@ -360,10 +360,11 @@ fn zero_data_runs_side_by_side_or_resumed_give_the_table_of_one_at_a_time() {
     assert!(!o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("zero-data inverted-pendulum seed ") && text(&o).contains("train.log"), "{}", text(&o));
 
-    // Killed (the experiment and its runs) inside seed 1's second iteration, then `--resume`: the
-    // table is the uninterrupted one, and the killed run logs each iteration once.
+    // Killed (the experiment and its runs) inside seed 1's second iteration, then `--resume` two
+    // at a time: seed 0 is kept, seed 1 continues, the table is the uninterrupted one, and the
+    // killed run logs each iteration once.
     let args = ["experiment", "zero-data", "--task", "inverted-pendulum", "--quick", "--quiet", "--seeds", "0,1", "--threads", "1", "--set", "run.runs_dir=killed"];
-    let mut child = Command::new(env!("CARGO_BIN_EXE_redm")).args(args).args(["--jobs", "2"]).current_dir(d.path()).process_group(0).spawn().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_redm")).args(args).current_dir(d.path()).process_group(0).spawn().unwrap();
     let root = d.path().join("killed/inverted-pendulum/experiment-zero-data");
     let start = std::time::Instant::now();
     let exp = loop {
@@ -380,10 +381,10 @@ fn zero_data_runs_side_by_side_or_resumed_give_the_table_of_one_at_a_time() {
     child.wait().unwrap();
     assert!(!seed_1.join("job.json").exists() && !exp.join("zero_data.csv").exists());
     let wrong = redm(&[&args[..], &["--resume", exp.to_str().unwrap(), "--set", "redm.e_total=3"]].concat(), d.path());
-    assert!(!wrong.status.success() && text(&wrong).contains("redm.e_total (2, 3)"), "{}", text(&wrong));
-    let o = redm(&[&args[..], &["--resume", exp.to_str().unwrap()]].concat(), d.path());
+    assert!(!wrong.status.success() && text(&wrong).contains("redm.e_total: 2 -> 3"), "{}", text(&wrong));
+    let o = redm(&[&args[..], &["--resume", exp.to_str().unwrap(), "--jobs", "2"]].concat(), d.path());
     assert!(o.status.success(), "{}", text(&o));
-    assert!(text(&o).contains("seed 1: resumes from its last checkpoint"), "{}", text(&o));
+    assert!(text(&o).contains("seed 0: finished before, kept") && text(&o).contains("seed 1: resumes from its last checkpoint"), "{}", text(&o));
     assert_eq!(std::fs::read_to_string(exp.join("zero_data.csv")).unwrap(), one);
     assert_eq!(common::csv_column(&seed_1.join("iteration.csv"), "iteration"), ["1", "2"]);
     assert!(std::fs::read_to_string(seed_1.join("train.log")).unwrap().contains("resuming"));
