@@ -62,8 +62,7 @@ impl ExperimentArgs {
         if run["algo"] != kind {
             bail!("--resume {}: the directory of `{}` (algo in {}), not of `{kind}`", dir.display(), run["algo"].as_str().unwrap_or("?"), meta.display());
         }
-        let argv: Vec<&str> = run["argv"].as_array().map_or(vec![], |a| a.iter().skip(1).filter_map(|v| v.as_str()).collect());
-        eprintln!("continuing {} (started {} as `redm {}`)", dir.display(), run["started_utc"].as_str().unwrap_or("?"), argv.join(" "));
+        eprintln!("continuing {} (started {} as `redm {}`)", dir.display(), run["started_utc"].as_str().unwrap_or("?"), command_line(&started_argv(&run)));
         Ok(RunDir { path: dir.to_path_buf() })
     }
 
@@ -356,11 +355,30 @@ fn quick_overrides() -> Vec<Override> {
         .collect()
 }
 
-/// Writes `summary.md` ending with the exact command line, so a table carries its overrides.
+/// Writes `summary.md` ending with the exact command line, so a table carries its overrides;
+/// a table finished by `--resume` also names the command that started it (from `run.json`) and
+/// says that its wall time is this invocation's.
 fn write_summary(dir: &Path, md: &str) -> Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).map(|a| if a.contains([' ', '"', '[']) { format!("'{a}'") } else { a }).collect();
-    std::fs::write(dir.join("summary.md"), format!("{md}\nCommand: `redm {}` (redm {}).\n", args.join(" "), env!("CARGO_PKG_VERSION")))?;
+    let now: Vec<String> = std::env::args().skip(1).collect();
+    let run = read_json(&dir.join("run.json"))?;
+    let started = started_argv(&run);
+    let first = if started != now {
+        format!(", continuing `redm {}` (started {}; the wall time above is this invocation's, the runs' own are in their job.json)", command_line(&started), run["started_utc"].as_str().unwrap_or("?"))
+    } else {
+        String::new()
+    };
+    std::fs::write(dir.join("summary.md"), format!("{md}\nCommand: `redm {}`{first} (redm {}).\n", command_line(&now), env!("CARGO_PKG_VERSION")))?;
     Ok(())
+}
+
+/// The arguments (without the program) of the command that created a run directory.
+fn started_argv(run: &serde_json::Value) -> Vec<String> {
+    run["argv"].as_array().map_or(vec![], |a| a.iter().skip(1).filter_map(|v| v.as_str().map(String::from)).collect())
+}
+
+/// Arguments as a shell line, those with spaces, quotes or brackets in single quotes.
+fn command_line(args: &[String]) -> String {
+    args.iter().map(|a| if a.contains([' ', '"', '[']) { format!("'{a}'") } else { a.clone() }).collect::<Vec<_>>().join(" ")
 }
 
 /// The config of `task` for one seed ([`ExperimentArgs::task_base`]) with the command line's

@@ -376,6 +376,9 @@ fn zero_data_runs_side_by_side_or_resumed_give_the_table_of_one_at_a_time() {
         std::thread::sleep(std::time::Duration::from_millis(20));
     };
     let seed_1 = exp.join("inverted-pendulum/seed_1");
+    // While it runs, a second `redm experiment` on its directory is kept out by the lock.
+    let locked = redm(&[&args[..], &["--resume", exp.to_str().unwrap()]].concat(), d.path());
+    assert!(!locked.status.success() && text(&locked).contains("another `redm experiment` is running this experiment"), "{}", text(&locked));
     assert!(child.try_wait().unwrap().is_none(), "the experiment finished before it could be killed");
     assert!(Command::new("kill").args(["-KILL", "--", &format!("-{}", child.id())]).status().unwrap().success());
     child.wait().unwrap();
@@ -390,6 +393,8 @@ fn zero_data_runs_side_by_side_or_resumed_give_the_table_of_one_at_a_time() {
     assert!(std::fs::read_to_string(seed_1.join("train.log")).unwrap().contains("resuming"));
     let summary = std::fs::read_to_string(exp.join("summary.md")).unwrap();
     assert!(summary.lines().any(|l| l.starts_with("| inverted-pendulum | 1 | ") && l.contains("(resumed: its last attempt)")), "{summary}");
+    let command = summary.lines().last().unwrap();
+    assert!(command.contains(&format!("--resume {} --jobs 2`, continuing `redm {}` (started ", exp.display(), args.join(" "))), "{command}");
 }
 
 /// `final_policy = best-in-candidates` ends the run with the snapshot that scores best on the final
