@@ -114,7 +114,7 @@ pub fn run(name: &str, config: &Config, overrides: &[Override], args: &Experimen
         "zero-data" => zero_data(config, overrides, args, device),
         "ablation" => ablation(config, overrides, args, device),
         "limited-data" | "mismatch" => offline_experiment(name, config, overrides, args, device),
-        "finetune" => finetune_experiment(config, overrides, args, device),
+        "finetune" => finetune_experiment(config, overrides, args),
         other => bail!("unknown experiment `{other}`; expected one of {}", NAMES.join(", ")),
     }
 }
@@ -939,7 +939,7 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
 /// Paper Section 4.1 / Figure 3: the rehearsed policy fine-tuned with a few real trajectories
 /// against the same architecture trained from scratch on the same data budget, at several
 /// gravities of InvertedPendulum (or `--task`'s parameters).
-fn finetune_experiment(config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
+fn finetune_experiment(config: &Config, overrides: &[Override], args: &ExperimentArgs) -> Result<()> {
     let task = if args.task_given { config.run.task } else { Task::InvertedPendulum };
     let p = task.param();
     let params: Vec<f64> = if args.quick { vec![p.default] } else { vec![p.paper_values[0], p.default, p.paper_values[p.paper_values.len() - 1]] };
@@ -964,10 +964,12 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
         Some(dir) => vec![(Config::load(Some(&dir.join("config.toml")), &[])?, dir.clone()); args.seeds.len()],
         None => runs.iter().map(|r| (r.cfg.clone(), r.dir.clone())).collect(),
     };
-    // Every fine-tuning run, checked before anything trains; one that finished before
-    // (`--resume`: its job.json holds its points) is kept.
+    // Every fine-tuning run is a `redm finetune` job of the rehearsed run, after the rehearsals;
+    // all are checked before anything trains.
     let mut tunes = Vec::new();
+    let mut where_ = Vec::new();
     for (&seed, (rehearsed_cfg, rehearsed_dir)) in args.seeds.iter().zip(&rehearsed) {
+        let rehearsed_dir = rehearsed_dir.to_str().with_context(|| format!("{}: not a UTF-8 path", rehearsed_dir.display()))?;
         for (i, &param) in params.iter().enumerate() {
             for (j, &method) in methods.iter().enumerate() {
                 let mut ov = ft_ov.clone();
@@ -975,37 +977,19 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
                 ov.push(Override::flag("seed", "run.seed", seed as i64));
                 let cfg = Config::from_toml(&rehearsed_cfg.to_toml()?, "the rehearsed run's config", &ov)?;
                 let label = format!("finetune {task} {}={param} {method} seed {seed}", p.name);
-                let name = format!("{}_{param}/{method}/seed_{seed}", p.name);
-                let dir = exp.path.join(&name);
-                let mut kept = None;
-                if dir.join("config.toml").exists() {
-                    check_saved_config(&label, &dir, &cfg)?;
-                    if dir.join("job.json").exists() {
-                        kept = Some(serde_json::from_value::<Vec<crate::finetune::FinetunePoint>>(job_record(&dir)?["points"].clone()).with_context(|| format!("{}: no points", dir.join("job.json").display()))?);
-                        eprintln!("{label}: finished before, kept ({})", dir.display());
-                    }
-                }
-                tunes.push((seed, i, j, label, cfg, name, rehearsed_dir, kept));
+                let dir = exp.path.join(format!("{}_{param}/{method}/seed_{seed}", p.name));
+                let command: &[&str] = if method == "scratch" { &["finetune", rehearsed_dir, "--scratch"] } else { &["finetune", rehearsed_dir] };
+                let progress = Progress { file: "finetune.csv", column: "episodes", total: cfg.finetune.episodes as u64, unit: "episodes" };
+                tunes.push(Job::new(&label, &cfg, &dir, command, false, progress)?);
+                where_.push((i, j, label, dir));
             }
         }
     }
     train_all(&runs, config.run.threads, args.jobs)?;
-    for (seed, i, j, label, cfg, name, rehearsed_dir, kept) in tunes {
-        let points = match kept {
-            Some(points) => points,
-            None => {
-                let t0 = Instant::now();
-                empty_dir(&exp.path.join(&name))?;
-                let run = exp.child(&name)?;
-                crate::checkpoint::write_atomic(&run.path.join("config.toml"), cfg.to_toml()?.as_bytes())?;
-                run::seed_everything(seed);
-                let mut sac = if methods[j] == "redm" { rehearsal::load_policy(&cfg, rehearsed_dir, device)? } else { rehearsal::new_policy(&cfg, device)? };
-                let points = crate::finetune::finetune(&cfg, &mut sac, None, &run, device)?;
-                write_json(&run.path.join("job.json"), &json!({"label": label, "points": points, "wall_s": t0.elapsed().as_secs_f64(), "threads": cfg.run.threads, "finished_utc": chrono::Utc::now().to_rfc3339()}))?;
-                points
-            }
-        };
-        eprintln!("{label}: {:?} ({:.0} s so far)", points.iter().map(|q| q.return_mean).collect::<Vec<_>>(), start.elapsed().as_secs_f64());
+    run_jobs(&tunes, config.run.threads, args.jobs)?;
+    for (i, j, label, dir) in where_ {
+        let points = crate::finetune::read_points(&dir)?;
+        eprintln!("{label}: {:?}", points.iter().map(|q| q.return_mean).collect::<Vec<_>>());
         results[i][j].push(points);
     }
     let eval_at: Vec<usize> = results[0][0][0].iter().map(|q| q.episodes).collect();
@@ -1029,11 +1013,12 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
         }
     }
     let md = format!(
-        "# Fine-tuning with a few trajectories (paper Figure 3)\n\nTask {task}; seeds {:?}; rehearsed policy {}; `redm` continues SAC on the rehearsed adaptive policy, `scratch` trains the same architecture from a fresh init on the same number of real episodes ({} SAC updates per env step, deterministic evaluation with {} episodes). Wall time {:.0} s.\n\n{md}",
+        "# Fine-tuning with a few trajectories (paper Figure 3)\n\nTask {task}; seeds {:?}; rehearsed policy {}; `redm` continues SAC on the rehearsed adaptive policy, `scratch` trains the same architecture from a fresh init on the same number of real episodes ({} SAC updates per env step, deterministic evaluation with {} episodes). Each fine-tuning run is a `redm finetune` process (`--scratch` for scratch), {} at a time. Wall time {:.0} s.\n\n{md}",
         args.seeds,
         args.from.as_ref().map_or("trained per seed with the shipped config".to_string(), |d| d.display().to_string()),
         Config::from_toml(&config.to_toml()?, "config", &ft_ov)?.finetune.updates_per_step,
         config.eval.episodes,
+        args.jobs,
         start.elapsed().as_secs_f64()
     );
     std::fs::write(exp.path.join("finetune.csv"), &csv)?;

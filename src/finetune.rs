@@ -12,7 +12,7 @@ use crate::rehearsal;
 use crate::rl::buffer::ReplayBuffer;
 use crate::rl::sac::Sac;
 use crate::run::RunDir;
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 use tch::{Device, Tensor};
@@ -50,7 +50,8 @@ pub struct FinetunePoint {
 
 /// Continues SAC on `sac` with `cfg.finetune.episodes` real episodes of `config.run.task` at
 /// `config.run.param`; `models`, when given, are the candidate set for mixed rehearsal rollouts.
-/// Writes the `finetune` metrics stream and the final policy to `run/checkpoints/policy.safetensors`.
+/// Writes the `finetune` metrics stream, the evaluations ([`POINTS_FILE`]) and the final policy
+/// to `run/checkpoints/policy.safetensors`.
 pub fn finetune(config: &Config, sac: &mut Sac, models: Option<&GaussianEnsemble>, run: &RunDir, device: Device) -> Result<Vec<FinetunePoint>> {
     let task = config.run.task;
     let cfg = &config.finetune;
@@ -98,7 +99,18 @@ pub fn finetune(config: &Config, sac: &mut Sac, models: Option<&GaussianEnsemble
     }
     bar.finish_and_clear();
     sac.save(&run.path.join("checkpoints").join("policy.safetensors"))?;
+    crate::run::write_json(&run.path.join(POINTS_FILE), &serde_json::to_value(&points)?)?;
     Ok(points)
+}
+
+/// The evaluations of a finished fine-tuning run, in its directory.
+pub const POINTS_FILE: &str = "points.json";
+
+/// The points a finished fine-tuning run in `dir` wrote ([`POINTS_FILE`]).
+pub fn read_points(dir: &std::path::Path) -> Result<Vec<FinetunePoint>> {
+    let path = dir.join(POINTS_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {} (written when a fine-tuning run finishes)", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: expected a list of fine-tuning evaluations", path.display()))
 }
 
 /// One episode with the stochastic policy and its context window: (s, a, r, s', terminated).

@@ -94,13 +94,22 @@ enum Command {
     },
     /// Fine-tune a rehearsed policy with a few online trajectories from the real environment.
     Finetune {
-        /// Run directory of the rehearsed policy.
-        run_dir: PathBuf,
+        /// Run directory of the rehearsed policy (its config.toml is the config unless --config
+        /// is given).
+        #[arg(value_name = "RUN_DIR")]
+        rehearsed: PathBuf,
         #[command(flatten)]
         task: TaskArgs,
         /// Number of online episodes.
         #[arg(long)]
         episodes: Option<usize>,
+        /// Train a fresh policy of the rehearsed one's architecture instead (real episodes only,
+        /// no rehearsal rollouts): the baseline of paper Figure 3.
+        #[arg(long)]
+        scratch: bool,
+        /// Write the fine-tuning run into this directory instead of a new `<runs_dir>/<task>/finetune/<time>_s<seed>/`.
+        #[arg(long, value_name = "DIR")]
+        run_dir: Option<PathBuf>,
     },
     /// Collect a D4RL-style HDF5 dataset in the real environment (sizes and targets: collect.*).
     Collect {
@@ -341,9 +350,10 @@ fn real_main(cli: Cli) -> Result<()> {
         ov.push(Override::flag("episodes", "finetune.episodes", *n as i64));
     }
     // A resumed run continues with the configuration it was started with; fine-tuning starts from
-    // the rehearsed run's.
+    // the rehearsed run's unless --config names another.
     let config_file = match &cli.command {
-        Command::Train { resume: Some(dir), .. } | Command::Finetune { run_dir: dir, .. } => Some(dir.join("config.toml")),
+        Command::Train { resume: Some(dir), .. } => Some(dir.join("config.toml")),
+        Command::Finetune { rehearsed, .. } => common.config.clone().or_else(|| Some(rehearsed.join("config.toml"))),
         _ => common.config.clone(),
     };
     let mut config = Config::load(config_file.as_deref(), &ov)?;
@@ -499,25 +509,26 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("wrote {} and {}, and the candidate models in {}", out.join("policy.pt").display(), out.join("policy.json").display(), out.join("models").display());
             Ok(())
         }
-        Command::Finetune { run_dir, .. } => {
-            let trained = Config::load(Some(&run_dir.join("config.toml")), &[])?.run.task;
+        Command::Finetune { rehearsed, scratch, run_dir, .. } => {
+            let trained = Config::load(Some(&rehearsed.join("config.toml")), &[])?.run.task;
             if config.run.task != trained {
-                bail!("{}: the run trained {trained}, not {}", run_dir.display(), config.run.task);
+                bail!("{}: the run trained {trained}, not {}", rehearsed.display(), config.run.task);
             }
             run::seed_everything(config.run.seed);
-            let mut sac = redm::rehearsal::load_policy(&config, &run_dir, device)?;
-            let models = if config.finetune.model_rollouts_per_episode > 0 {
-                let set = redm::rehearsal::load_candidates(&run_dir, &config, redm::rehearsal::CandidateSet::Generated, device)?;
+            let mut sac = if scratch { redm::rehearsal::new_policy(&config, device)? } else { redm::rehearsal::load_policy(&config, &rehearsed, device)? };
+            let models = if config.finetune.model_rollouts_per_episode > 0 && !scratch {
+                let set = redm::rehearsal::load_candidates(&rehearsed, &config, redm::rehearsal::CandidateSet::Generated, device)?;
                 Some(redm::rehearsal::rehearsal_set(&set, &config.redm)?)
             } else {
                 None
             };
-            let dir = RunDir::create(&config, "finetune")?;
-            write_json(&dir.path.join("parent.json"), &serde_json::json!({"parent": run_dir, "policy": run_dir.join("checkpoints").join("policy.safetensors")}))?;
+            let dir = new_run_dir(&config, "finetune", run_dir)?;
+            write_json(&dir.path.join("parent.json"), &serde_json::json!({"parent": rehearsed, "policy": (!scratch).then(|| rehearsed.join("checkpoints").join("policy.safetensors")), "scratch": scratch}))?;
             let points = redm::finetune::finetune(&config, &mut sac, models.as_ref(), &dir, device)?;
             redm::export::export_policy(&mut sac, config.run.task, &dir.path.join("export"))?;
             let task = config.run.task;
-            println!("{task} {}={}: fine-tuned {} from {}", task.param().name, config.run.param.unwrap_or(task.param().default), dir.path.display(), run_dir.display());
+            let from = if scratch { format!("scratch ({}'s architecture)", rehearsed.display()) } else { rehearsed.display().to_string() };
+            println!("{task} {}={}: fine-tuned {} from {from}", task.param().name, config.run.param.unwrap_or(task.param().default), dir.path.display());
             for p in &points {
                 println!("  after {:>3} episodes ({:>6} env steps): return {:.1} ± {:.1}", p.episodes, p.env_steps, p.return_mean, p.return_std);
             }

@@ -278,12 +278,37 @@ fn finetune_continues_a_rehearsed_policy() {
     let o = redm(&["finetune", run.to_str().unwrap(), "--task", "mountain-car", "--quiet"], d.path());
     assert!(!o.status.success() && text(&o).contains("inverted-pendulum"), "{}", text(&o));
 
-    let o = redm(&["experiment", "finetune", "--quick", "--from", run.to_str().unwrap(), "--quiet"], d.path());
+    // --scratch trains the same architecture from a fresh init into --run-dir.
+    let scratch = d.path().join("scratch");
+    let o = redm(&["finetune", run.to_str().unwrap(), "--scratch", "--run-dir", scratch.to_str().unwrap(), "--episodes", "1", "--set", "finetune.eval_at=[0]", "--set", "eval.episodes=1", "--quiet"], d.path());
     assert!(o.status.success(), "{}", text(&o));
-    let exp = std::fs::read_dir(d.path().join("runs/inverted-pendulum/experiment-finetune")).unwrap().next().unwrap().unwrap().path();
-    let csv = std::fs::read_to_string(exp.join("finetune.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 1 + 2 * 3, "{csv}");
+    assert!(std::fs::read_to_string(scratch.join("parent.json")).unwrap().contains("\"scratch\": true"));
+    assert!(f64::try_from((load(&run) - load(&scratch)).abs().sum(tch::Kind::Float)).unwrap() > 0.0);
+
+    // The quick Figure 3 table; its fine-tuning runs are `redm finetune` jobs, so two at a time
+    // give the same table, and a resumed table keeps the finished ones.
+    let table = |extra: &[&str]| {
+        let root = d.path().join("runs/inverted-pendulum/experiment-finetune");
+        let before: Vec<_> = std::fs::read_dir(&root).map(|r| r.map(|e| e.unwrap().path()).collect()).unwrap_or_default();
+        let o = redm(&[&["experiment", "finetune", "--quick", "--from", run.to_str().unwrap(), "--quiet", "--threads", "1"], extra].concat(), d.path());
+        assert!(o.status.success(), "{}", text(&o));
+        let exp = match extra.iter().position(|a| *a == "--resume") {
+            Some(i) => std::path::PathBuf::from(extra[i + 1]),
+            None => std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().path()).find(|p| !before.contains(p)).unwrap(),
+        };
+        (std::fs::read_to_string(exp.join("finetune.csv")).unwrap(), exp, text(&o))
+    };
+    let (one, exp, _) = table(&[]);
+    assert_eq!(one.lines().count(), 1 + 2 * 3, "{one}");
     assert!(exp.join("summary.md").exists() && exp.join("plots/figure3_finetune.png").exists());
+    let (two, exp, _) = table(&["--jobs", "2"]);
+    assert_eq!(one, two);
+    let tuned = exp.join("gravity_scale_1/scratch/seed_0");
+    assert!(tuned.join("points.json").exists() && tuned.join("train.log").exists());
+    std::fs::remove_file(tuned.join("job.json")).unwrap();
+    let (resumed, _, out) = table(&["--resume", exp.to_str().unwrap()]);
+    assert_eq!(one, resumed);
+    assert!(out.contains("redm seed 0: finished before, kept") && !out.contains("scratch seed 0: finished before"), "{out}");
 }
 
 #[test]
