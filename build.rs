@@ -35,4 +35,17 @@ fn main() {
     println!("cargo:rustc-env=REDM_BUILD_SITE_PACKAGES={site}");
     println!("cargo:rustc-env=REDM_BUILD_PYTHON_HOME={home}");
     println!("cargo:rustc-env=REDM_BUILD_PYTHON={python}");
+
+    // The commit the binary was built from, `-dirty` with uncommitted changes to tracked files,
+    // for the provenance of runs (run.json, job.json, summaries); `unknown` outside a git checkout.
+    for watched in [".git/HEAD", ".git/refs/heads", ".git/index", "src", "Cargo.toml", "build.rs"] {
+        println!("cargo:rerun-if-changed={watched}");
+    }
+    let git = |args: &[&str]| Command::new("git").args(args).output().ok().filter(|o| o.status.success()).map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    let commit = match git(&["rev-parse", "--short=12", "HEAD"]) {
+        Some(hash) if git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty()) => format!("{hash}-dirty"),
+        Some(hash) => hash,
+        None => "unknown".into(),
+    };
+    println!("cargo:rustc-env=REDM_GIT_COMMIT={commit}");
 }

@@ -367,7 +367,7 @@ fn write_summary(dir: &Path, md: &str) -> Result<()> {
     } else {
         String::new()
     };
-    std::fs::write(dir.join("summary.md"), format!("{md}\nCommand: `redm {}`{first} (redm {}).\n", command_line(&now), env!("CARGO_PKG_VERSION")))?;
+    std::fs::write(dir.join("summary.md"), format!("{md}\nCommand: `redm {}`{first} (redm {}, commit {}).\n", command_line(&now), env!("CARGO_PKG_VERSION"), run::COMMIT))?;
     Ok(())
 }
 
@@ -640,6 +640,7 @@ fn run_child(exe: &Path, job: &Job, bar: &indicatif::ProgressBar) -> Result<f64>
         "threads": job.threads,
         "device": job.device,
         "redm": env!("CARGO_PKG_VERSION"),
+        "redm_commit": run::COMMIT,
         "finished_utc": chrono::Utc::now().to_rfc3339(),
     });
     write_json(&job.dir.join("job.json"), &record)?;

@@ -80,6 +80,7 @@ fn write_spec(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
     let json = serde_json::json!({
         "format": "redm TorchScript policy v1",
         "redm_version": env!("CARGO_PKG_VERSION"),
+        "redm_commit": crate::run::COMMIT,
         "task": task.name(),
         "env_id": task.gym_id(),
         "param_name": task.param().name,

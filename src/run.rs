@@ -16,6 +16,10 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use tch::Device;
 
+/// The commit this binary was built from (`-dirty`: with uncommitted changes; `unknown`: not
+/// built in a git checkout), recorded next to the version in run.json, job.json and summaries.
+pub const COMMIT: &str = env!("REDM_GIT_COMMIT");
+
 static QUIET: AtomicBool = AtomicBool::new(false);
 
 /// `--quiet`: no progress bars.
@@ -179,6 +183,7 @@ impl RunDir {
             "task": config.run.task.name(),
             "seed": config.run.seed,
             "redm_version": env!("CARGO_PKG_VERSION"),
+            "redm_commit": COMMIT,
             "started_utc": chrono::Utc::now().to_rfc3339(),
             "argv": std::env::args().collect::<Vec<_>>(),
         });
