@@ -38,12 +38,21 @@ fn main() {
 
     // The commit the binary was built from, `-dirty` with uncommitted changes to tracked files,
     // for the provenance of runs (run.json, job.json, summaries); `unknown` outside a git checkout.
-    for watched in [".git/HEAD", ".git/refs/heads", ".git/index", "src", "Cargo.toml", "build.rs"] {
-        println!("cargo:rerun-if-changed={watched}");
-    }
+    // Watched: what is compiled in (src, the embedded configs and Python scripts) and the git
+    // files a commit or checkout changes (only those that exist: a missing one would rerun this
+    // script on every build).
     let git = |args: &[&str]| Command::new("git").args(args).output().ok().filter(|o| o.status.success()).map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    let mut watched: Vec<std::path::PathBuf> = ["src", "configs", "scripts", "Cargo.toml", "Cargo.lock", "build.rs"].iter().map(Into::into).collect();
+    for dir in [git(&["rev-parse", "--git-dir"]), git(&["rev-parse", "--git-common-dir"])].into_iter().flatten() {
+        let dir = std::path::PathBuf::from(dir);
+        watched.extend([dir.join("HEAD"), dir.join("index"), dir.join("refs").join("heads"), dir.join("packed-refs")]);
+    }
+    for path in watched.iter().filter(|p| p.exists()) {
+        println!("cargo:rerun-if-changed={}", path.display());
+    }
     let commit = match git(&["rev-parse", "--short=12", "HEAD"]) {
-        Some(hash) if git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty()) => format!("{hash}-dirty"),
+        // --no-optional-locks: no index refresh, which would itself look like a change next build.
+        Some(hash) if git(&["--no-optional-locks", "status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty()) => format!("{hash}-dirty"),
         Some(hash) => hash,
         None => "unknown".into(),
     };

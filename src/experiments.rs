@@ -92,7 +92,11 @@ fn lock(dir: &Path) -> Result<()> {
     let path = dir.join(".lock");
     let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
     if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-        bail!("{}: another `redm experiment` is running this experiment (it holds the lock {})", dir.display(), path.display());
+        let e = std::io::Error::last_os_error();
+        if e.kind() == std::io::ErrorKind::WouldBlock {
+            bail!("{}: another `redm experiment` is running this experiment (it holds the lock {})", dir.display(), path.display());
+        }
+        return Err(e).with_context(|| format!("locking {}", path.display()));
     }
     // Held until the process exits (the descriptor is closed on exec: jobs do not inherit it).
     std::mem::forget(file);
@@ -476,7 +480,15 @@ impl Job {
         if dir.join("config.toml").exists() {
             check_saved_config(label, dir, cfg)?;
             if dir.join("job.json").exists() {
-                job_record(dir)?;
+                let record = job_record(dir)?;
+                // The command holds what the config does not, e.g. the rehearsed run a fine-tuning run started from.
+                let ran: Vec<&str> = record["args"].as_array().map_or(vec![], |a| a.iter().filter_map(|v| v.as_str()).collect());
+                if !ran.starts_with(command) {
+                    bail!("{label}: {} finished as `redm {}`, but this table runs it as `redm {} …`; resume with the command line that started the experiment (above)", dir.display(), ran.join(" "), command.join(" "));
+                }
+                if record["redm_commit"].as_str().is_some_and(|c| c != run::COMMIT) {
+                    eprintln!("warning: {label}: kept a run finished by redm commit {}, this is {}", record["redm_commit"].as_str().unwrap_or("?"), run::COMMIT);
+                }
                 job.start = Start::Done;
                 eprintln!("{label}: finished before, kept ({})", dir.display());
             } else if resumable && dir.join("checkpoints").join("state.json").exists() {
@@ -527,7 +539,8 @@ impl Job {
 /// error names the first that failed (finished runs stay on disk).
 fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<()> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-    let exe = std::env::current_exe().context("locating the redm executable")?;
+    // The running image itself (Linux), which stays valid when a rebuild replaces the file.
+    let exe = if cfg!(target_os = "linux") { PathBuf::from("/proc/self/exe") } else { std::env::current_exe().context("locating the redm executable")? };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = if threads == 0 { cores } else { threads };
     if parallel > 1 && parallel * threads > cores {
@@ -602,7 +615,17 @@ fn run_child(exe: &Path, job: &Job, bar: &indicatif::ProgressBar) -> Result<f64>
     #[cfg(target_os = "linux")]
     unsafe {
         use std::os::unix::process::CommandExt;
-        command.pre_exec(|| if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) == 0 { Ok(()) } else { Err(std::io::Error::last_os_error()) });
+        let parent = libc::getpid();
+        command.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The experiment died before the signal was armed.
+            if libc::getppid() != parent {
+                libc::_exit(1);
+            }
+            Ok(())
+        });
     }
     let mut child = command.spawn().with_context(|| format!("{}: starting {}", job.label, exe.display()))?;
     let progress = job.dir.join(job.progress.file);
@@ -976,7 +999,10 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
                 let mut ov = ft_ov.clone();
                 ov.push(Override::flag("param", "run.param", param));
                 ov.push(Override::flag("seed", "run.seed", seed as i64));
-                let cfg = Config::from_toml(&rehearsed_cfg.to_toml()?, "the rehearsed run's config", &ov)?;
+                let mut cfg = Config::from_toml(&rehearsed_cfg.to_toml()?, "the rehearsed run's config", &ov)?;
+                // Where the table runs, not where a `--from` run was trained.
+                cfg.run.threads = config.run.threads;
+                cfg.run.device.clone_from(&config.run.device);
                 let label = format!("finetune {task} {}={param} {method} seed {seed}", p.name);
                 let dir = exp.path.join(format!("{}_{param}/{method}/seed_{seed}", p.name));
                 let command: &[&str] = if method == "scratch" { &["finetune", rehearsed_dir, "--scratch"] } else { &["finetune", rehearsed_dir] };
@@ -1029,15 +1055,20 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     Ok(())
 }
 
+/// Where an offline table keeps the `kind` dataset of `task` ([`dataset`]).
+fn dataset_file(exp: &RunDir, task: Task, kind: crate::collect::Kind) -> PathBuf {
+    exp.path.join("data").join(format!("{}-{kind}.hdf5", task.name()))
+}
+
 /// The `kind` dataset of `task` for an offline table: collected as `redm collect` does (from
 /// `seed_everything(seed)`, at gravity 1.0) into `<exp>/data/<task>-<kind>.hdf5`, with a subset
 /// per nonzero entry of `sizes`. `<exp>/data/<task>-<kind>.json` marks it complete with its seed
 /// and `collect` settings: a resumed table reuses it (refusing other settings) and cuts from it
 /// only the subsets it lacks, so every run of a table trains on the same file.
-fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, seed: u64, sizes: &[usize], device: Device) -> Result<PathBuf> {
+fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, seed: u64, sizes: &[usize], device: Device) -> Result<()> {
+    let file = dataset_file(exp, task, kind);
     let data = exp.path.join("data");
-    let file = data.join(format!("{}-{kind}.hdf5", task.name()));
-    let marker = data.join(format!("{}-{kind}.json", task.name()));
+    let marker = file.with_extension("json");
     let subsets: Vec<usize> = sizes.iter().copied().filter(|&k| k > 0).collect();
     let settings = json!({"seed": seed, "param": 1.0, "collect": base.collect});
     if marker.exists() && file.exists() {
@@ -1053,7 +1084,7 @@ fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, 
             }
         }
         eprintln!("{task} {kind} data: collected before ({})", file.display());
-        return Ok(file);
+        return Ok(());
     }
     let mut cfg = base.clone();
     cfg.run.seed = seed;
@@ -1063,7 +1094,7 @@ fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, 
     run::seed_everything(seed);
     let collected = crate::collect::collect(&cfg, kind, Some(&file), &subsets, device)?;
     write_json(&marker, &json!({"file": collected.file, "subsets": collected.subsets, "settings": settings, "collected_in": collected.run.path}))?;
-    Ok(collected.file)
+    Ok(())
 }
 
 /// A JSON file, or an error naming it.
@@ -1109,11 +1140,13 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
     // Rows of the table: (task, dataset label, kind, size, algorithm), each trained once per seed.
     let mut rows: Vec<(Task, String, DataKind, usize, &str)> = Vec::new();
     let mut runs = Vec::new();
+    let mut datasets = Vec::new();
     for &task in &tasks {
         let mut base: Vec<Override> = quick_ov.clone();
         base.extend(overrides.iter().filter(|o| !o.assignment.starts_with("run.task=")).cloned());
         for &kind in &kinds {
-            let file = dataset(&exp, task, kind, &args.task_base(task, &base)?, args.seeds[0], &sizes, device)?;
+            let file = dataset_file(&exp, task, kind);
+            datasets.push((task, kind, args.task_base(task, &base)?));
             for &size in &sizes {
                 let path = if size > 0 { collect::subset_path(&file, size) } else { file.clone() };
                 let label = format!("{}-{kind}{}", task.name(), if size > 0 { format!("-{size}") } else { String::new() });
@@ -1131,7 +1164,12 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
             }
         }
     }
-    train_all(&runs, config.run.threads, args.jobs)?;
+    // Every run is checked before a dataset is collected or cut.
+    let jobs = runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?;
+    for (task, kind, base) in &datasets {
+        dataset(&exp, *task, *kind, base, args.seeds[0], &sizes, device)?;
+    }
+    run_jobs(&jobs, config.run.threads, args.jobs)?;
     let mut figures: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
     let mut finished = runs.iter();
     for (task, label, kind, size, algo) in rows {

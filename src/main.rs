@@ -582,14 +582,19 @@ fn real_main(cli: Cli) -> Result<()> {
     }
 }
 
-/// A comma-separated flag value parsed item by item; the error names the flag and the item.
+/// A comma-separated flag value parsed item by item; the error names the flag and the item. An
+/// item given twice is refused.
 fn list<T: std::str::FromStr>(flag: &str, value: Option<&String>) -> Result<Option<Vec<T>>>
 where
     T::Err: std::fmt::Display,
 {
-    value
-        .map(|v| v.split(',').map(|s| s.trim().parse::<T>().map_err(|e| anyhow::anyhow!("{flag} {v}: `{s}`: {e}"))).collect::<Result<Vec<T>>>())
-        .transpose()
+    let Some(v) = value else { return Ok(None) };
+    let items: Vec<&str> = v.split(',').map(str::trim).collect();
+    // A repeat would be two runs in one directory.
+    if let Some((i, s)) = items.iter().enumerate().find(|(i, s)| items[..*i].contains(s)) {
+        bail!("{flag} {v}: `{s}` is given twice (item {})", i + 1);
+    }
+    items.iter().map(|s| s.parse::<T>().map_err(|e| anyhow::anyhow!("{flag} {v}: `{s}`: {e}"))).collect::<Result<Vec<T>>>().map(Some)
 }
 
 /// The `redm envs` table (written in one go: `redm envs | head` must not panic on a closed pipe).

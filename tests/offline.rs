@@ -155,9 +155,10 @@ fn quick_limited_data_experiment_writes_its_table() {
     let rows: Vec<&str> = csv.lines().skip(1).collect();
     assert_eq!(rows.len(), 2, "{csv}");
     assert!(rows[0].starts_with("hopper,random,300,td3bc,") && rows[1].starts_with("hopper,random,300,mopo,"), "{csv}");
-    // `--resume` as if killed before the two runs were marked finished: the data is kept, MOPO
-    // continues from its last checkpoint, TD3+BC (no per-epoch checkpoint) trains again, and the
-    // table is the same.
+    // `--resume` as if killed after the two runs' last epochs but before they were marked
+    // finished: the data is kept, MOPO resumes from its checkpoint (its last epoch's, so nothing is
+    // left to train; a run killed mid-way resumes as `killed_offline_run_resumes_with_its_history`
+    // checks), TD3+BC (no per-epoch checkpoint) trains again, and the table is the same.
     let rows_args = ["experiment", "limited-data", "--task", "hopper", "--quick", "--quiet", "--sizes", "300", "--algos", "td3bc,mopo", "--set", "run.runs_dir=rows", "--resume", exp.to_str().unwrap()];
     for algo in ["td3bc", "mopo"] {
         std::fs::remove_file(exp.join(format!("hopper-random-300/{algo}/seed_0/job.json"))).unwrap();

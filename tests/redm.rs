@@ -278,12 +278,22 @@ fn finetune_continues_a_rehearsed_policy() {
     let o = redm(&["finetune", run.to_str().unwrap(), "--task", "mountain-car", "--quiet"], d.path());
     assert!(!o.status.success() && text(&o).contains("inverted-pendulum"), "{}", text(&o));
 
-    // --scratch trains the same architecture from a fresh init into --run-dir.
-    let scratch = d.path().join("scratch");
-    let o = redm(&["finetune", run.to_str().unwrap(), "--scratch", "--run-dir", scratch.to_str().unwrap(), "--episodes", "1", "--set", "finetune.eval_at=[0]", "--set", "eval.episodes=1", "--quiet"], d.path());
-    assert!(o.status.success(), "{}", text(&o));
+    // --scratch trains the same architecture from a fresh init into --run-dir: the same episode
+    // and updates from the rehearsed weights end elsewhere.
+    let tune = |name: &str, scratch: bool| {
+        let dir = d.path().join(name);
+        let mut args = vec!["finetune", run.to_str().unwrap(), "--run-dir", dir.to_str().unwrap(), "--episodes", "1", "--set", "finetune.eval_at=[1]", "--set", "finetune.updates_per_step=1", "--set", "eval.episodes=1", "--quiet"];
+        if scratch {
+            args.push("--scratch");
+        }
+        let o = redm(&args, d.path());
+        assert!(o.status.success(), "{}", text(&o));
+        dir
+    };
+    let (scratch, tuned) = (tune("scratch", true), tune("tuned", false));
     assert!(std::fs::read_to_string(scratch.join("parent.json")).unwrap().contains("\"scratch\": true"));
-    assert!(f64::try_from((load(&run) - load(&scratch)).abs().sum(tch::Kind::Float)).unwrap() > 0.0);
+    assert!(std::fs::read_to_string(tuned.join("parent.json")).unwrap().contains("\"scratch\": false"));
+    assert!(f64::try_from((load(&tuned) - load(&scratch)).abs().sum(tch::Kind::Float)).unwrap() > 0.0);
 
     // The quick Figure 3 table; its fine-tuning runs are `redm finetune` jobs, so two at a time
     // give the same table, and a resumed table keeps the finished ones.
@@ -308,7 +318,10 @@ fn finetune_continues_a_rehearsed_policy() {
     std::fs::remove_file(tuned.join("job.json")).unwrap();
     let (resumed, _, out) = table(&["--resume", exp.to_str().unwrap()]);
     assert_eq!(one, resumed);
-    assert!(out.contains("redm seed 0: finished before, kept") && !out.contains("scratch seed 0: finished before"), "{out}");
+    assert!(out.contains("redm seed 0: finished before, kept") && out.contains("scratch seed 0: nothing to continue, starts again"), "{out}");
+    // A finished run is kept only for the rehearsed run it was tuned from.
+    let o = redm(&["experiment", "finetune", "--quick", "--from", scratch.to_str().unwrap(), "--quiet", "--threads", "1", "--resume", exp.to_str().unwrap()], d.path());
+    assert!(!o.status.success() && text(&o).contains("finished as `redm finetune"), "{}", text(&o));
 }
 
 #[test]
@@ -384,6 +397,27 @@ fn zero_data_runs_side_by_side_or_resumed_give_the_table_of_one_at_a_time() {
         .unwrap();
     assert!(!o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("zero-data inverted-pendulum seed ") && text(&o).contains("train.log"), "{}", text(&o));
+
+    // A job dies with its experiment (parent-death signal): left alone, this one would train 100
+    // iterations.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_redm"))
+        .args(["experiment", "zero-data", "--task", "inverted-pendulum", "--quick", "--quiet", "--seeds", "0", "--threads", "1", "--set", "redm.e_total=100", "--set", "run.runs_dir=orphan"])
+        .current_dir(d.path())
+        .spawn()
+        .unwrap();
+    let job_alive = || std::fs::read_dir("/proc").unwrap().filter_map(|e| std::fs::read(e.ok()?.path().join("cmdline")).ok()).any(|c| String::from_utf8_lossy(&c).contains("orphan/inverted-pendulum/experiment-zero-data"));
+    let start = std::time::Instant::now();
+    while !job_alive() {
+        assert!(start.elapsed().as_secs() < 60, "the job did not start");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let start = std::time::Instant::now();
+    while job_alive() {
+        assert!(start.elapsed().as_millis() < 2000, "the job outlived its experiment");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
 
     // Killed (the experiment and its runs) inside seed 1's second iteration, then `--resume` two
     // at a time: seed 0 is kept, seed 1 continues, the table is the uninterrupted one, and the
