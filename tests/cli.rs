@@ -58,6 +58,9 @@ fn bad_config_fails_before_creating_a_run_dir() {
     let o = redm(&["eval", "--task", "cartpole"], d.path());
     assert!(!o.status.success());
     assert!(text(&o).contains("--task cartpole"), "{}", text(&o));
+    // A seed given twice would be two runs in one directory.
+    let o = redm(&["experiment", "zero-data", "--quick", "--seeds", "0,1,0"], d.path());
+    assert!(!o.status.success() && text(&o).contains("--seeds 0,1,0: `0` is given twice (item 3)"), "{}", text(&o));
     assert!(!d.path().join("runs").exists());
 }
 
