@@ -992,6 +992,7 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     // all are checked before anything trains.
     let mut tunes = Vec::new();
     let mut where_ = Vec::new();
+    let mut settings = None;
     for (&seed, (rehearsed_cfg, rehearsed_dir)) in args.seeds.iter().zip(&rehearsed) {
         let rehearsed_dir = rehearsed_dir.to_str().with_context(|| format!("{}: not a UTF-8 path", rehearsed_dir.display()))?;
         for (i, &param) in params.iter().enumerate() {
@@ -1003,6 +1004,7 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
                 // Where the table runs, not where a `--from` run was trained.
                 cfg.run.threads = config.run.threads;
                 cfg.run.device.clone_from(&config.run.device);
+                settings.get_or_insert_with(|| (cfg.finetune.clone(), cfg.eval.episodes));
                 let label = format!("finetune {task} {}={param} {method} seed {seed}", p.name);
                 let dir = exp.path.join(format!("{}_{param}/{method}/seed_{seed}", p.name));
                 let command: &[&str] = if method == "scratch" { &["finetune", rehearsed_dir, "--scratch"] } else { &["finetune", rehearsed_dir] };
@@ -1040,11 +1042,12 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
         }
     }
     let md = format!(
-        "# Fine-tuning with a few trajectories (paper Figure 3)\n\nTask {task}; seeds {:?}; rehearsed policy {}; `redm` continues SAC on the rehearsed adaptive policy, `scratch` trains the same architecture from a fresh init on the same number of real episodes ({} SAC updates per env step, deterministic evaluation with {} episodes). Each fine-tuning run is a `redm finetune` process (`--scratch` for scratch), {} at a time. Wall time {:.0} s.\n\n{md}",
+        "# Fine-tuning with a few trajectories (paper Figure 3)\n\nTask {task}; seeds {:?}; rehearsed policy {}; `redm` continues SAC on the rehearsed adaptive policy, `scratch` trains the same architecture from a fresh init on the same number of real episodes ({} SAC updates per env step, {} rehearsal rollouts in the rehearsed run's candidates per episode, deterministic evaluation with {} episodes). Each fine-tuning run is a `redm finetune` process (`--scratch` for scratch), {} at a time. Wall time {:.0} s.\n\n{md}",
         args.seeds,
         args.from.as_ref().map_or("trained per seed with the shipped config".to_string(), |d| d.display().to_string()),
-        Config::from_toml(&config.to_toml()?, "config", &ft_ov)?.finetune.updates_per_step,
-        config.eval.episodes,
+        settings.as_ref().map_or(0, |(f, _)| f.updates_per_step),
+        settings.as_ref().map_or(0, |(f, _)| f.model_rollouts_per_episode),
+        settings.as_ref().map_or(0, |(_, episodes)| *episodes),
         args.jobs,
         start.elapsed().as_secs_f64()
     );

@@ -103,8 +103,8 @@ enum Command {
         /// Number of online episodes.
         #[arg(long)]
         episodes: Option<usize>,
-        /// Train a fresh policy of the rehearsed one's architecture instead (real episodes only,
-        /// no rehearsal rollouts): the baseline of paper Figure 3.
+        /// Start from a fresh policy of the config's architecture instead of the rehearsed one
+        /// (the same episodes and updates): the baseline of paper Figure 3.
         #[arg(long)]
         scratch: bool,
         /// Write the fine-tuning run into this directory instead of a new `<runs_dir>/<task>/finetune/<time>_s<seed>/`.
@@ -516,7 +516,7 @@ fn real_main(cli: Cli) -> Result<()> {
             }
             run::seed_everything(config.run.seed);
             let mut sac = if scratch { redm::rehearsal::new_policy(&config, device)? } else { redm::rehearsal::load_policy(&config, &rehearsed, device)? };
-            let models = if config.finetune.model_rollouts_per_episode > 0 && !scratch {
+            let models = if config.finetune.model_rollouts_per_episode > 0 {
                 let set = redm::rehearsal::load_candidates(&rehearsed, &config, redm::rehearsal::CandidateSet::Generated, device)?;
                 Some(redm::rehearsal::rehearsal_set(&set, &config.redm)?)
             } else {
