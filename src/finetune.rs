@@ -88,6 +88,11 @@ pub fn finetune(config: &Config, sac: &mut Sac, models: Option<&GaussianEnsemble
             let starts = rehearsal::starts_for(task, &config.redm, models.members, cfg.model_rollouts_per_episode, device);
             rehearsal::add_model_rollouts(task, sac, &mut buffer, models, rehearsal::MemberDraw::PerTrajectory, &starts, config.redm.horizon, None);
         }
+        if sac.updates == 0 {
+            // A fresh policy (the scratch baseline) fits its context standardisation to its own
+            // first data, as rehearsal does; a rehearsed one keeps its own.
+            sac.fit_context_scaler(&buffer);
+        }
         for _ in 0..cfg.updates_per_step * len as usize {
             sac.update(&buffer);
         }

@@ -294,6 +294,13 @@ fn finetune_continues_a_rehearsed_policy() {
     assert!(std::fs::read_to_string(scratch.join("parent.json")).unwrap().contains("\"scratch\": true"));
     assert!(std::fs::read_to_string(tuned.join("parent.json")).unwrap().contains("\"scratch\": false"));
     assert!(f64::try_from((load(&tuned) - load(&scratch)).abs().sum(tch::Kind::Float)).unwrap() > 0.0);
+    // A fresh policy with standardised context features fits them to its own first data.
+    let fitted = d.path().join("scratch_standardized");
+    let o = redm(&["finetune", run.to_str().unwrap(), "--scratch", "--run-dir", fitted.to_str().unwrap(), "--episodes", "1", "--set", "encoder.standardize_inputs=true", "--set", "finetune.eval_at=[1]", "--set", "finetune.updates_per_step=1", "--set", "eval.episodes=1", "--quiet"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let weights = tch::Tensor::read_safetensors(fitted.join("checkpoints/policy.safetensors")).unwrap();
+    let std = &weights.iter().find(|(k, _)| k == "critic.encoder.input_std").unwrap().1;
+    assert!(f64::try_from((std - 1.0).abs().max()).unwrap() > 0.1, "{std:?}");
 
     // The quick Figure 3 table; its fine-tuning runs are `redm finetune` jobs, so two at a time
     // give the same table, and a resumed table keeps the finished ones.
