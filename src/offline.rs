@@ -442,6 +442,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
             last = sac.update_on(&batch);
         }
         let update_seconds = clock.elapsed().as_secs_f64();
+        crate::rl::ensure_finite("critic_loss", last.critic_loss, &format!("epoch {epoch}"))?;
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         metrics.log("model_returns", &record! {"epoch" => epoch, "returns" => returns.task.clone(), "trained" => returns.trained.clone()})?;
         let mut rec = record! {"epoch" => epoch, "models" => set.members, "model_return_mean" => mean(&returns.task), "model_return_trained_mean" => mean(&returns.trained), "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "alpha" => last.alpha, "gen_seconds" => gen_seconds, "rollout_seconds" => rollout_seconds, "update_seconds" => update_seconds, "wall_s" => start.elapsed().as_secs_f64(), "peak_rss_mib" => crate::run::peak_rss_mib()};

@@ -1166,6 +1166,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         random_models.push(new_candidate(task, cfg, device)?);
         let stacked = rehearsal_set(&models, cfg)?;
         let pol = optimize_policy(task, cfg, &mut sac, &mut buffer, &stacked, device)?;
+        crate::rl::ensure_finite("critic_loss", pol.critic_loss, &format!("iteration {}", k + 1))?;
         let mut rec = record! {
             "iteration" => k + 1, "models" => models.len(),
             "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean,

@@ -480,3 +480,15 @@ fn best_in_candidates_keeps_the_best_scoring_snapshot() {
     assert_eq!(policy, std::fs::read(run.join(format!("checkpoints/snapshots/policy_{best:03}.safetensors"))).unwrap(), "selected {best} of {scores:?}");
     assert!(run.join("export/policy.pt").exists());
 }
+
+/// A run whose critics diverge (an absurd learning rate) stops at the iteration where the loss
+/// turned NaN, naming it, and logs nothing of that iteration.
+#[test]
+fn a_diverged_run_stops_naming_its_iteration() {
+    let d = tempfile::tempdir().unwrap();
+    let mut args = vec!["train", "--task", "inverted-pendulum", "--seed", "3", "--set", "redm.e_total=2", "--set", "sac.q_lr=1e38", "--run-dir", "nan"];
+    args.extend(TINY);
+    let o = redm(&args, d.path());
+    assert!(!o.status.success() && text(&o).contains("iteration 1: critic_loss = NaN: the training diverged"), "{}", text(&o));
+    assert!(!d.path().join("nan/iteration.csv").exists());
+}

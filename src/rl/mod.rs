@@ -11,7 +11,7 @@ use crate::tasks::Task;
 use tch::Device;
 use crate::record;
 use crate::run::MetricsWriter;
-use anyhow::Result;
+use anyhow::{bail, Result};
 use serde::Serialize;
 use std::time::Instant;
 
@@ -67,3 +67,13 @@ pub fn log_eval(metrics: &mut MetricsWriter, report: &mut OnlineReport, res: &Ev
     metrics.log("eval", &record! {"env_step" => report.env_steps, "eval_return_mean" => res.mean, "eval_return_std" => res.std, "wall_s" => wall, "updates" => updates})
 }
 
+
+/// Stops a learner whose `name` (a loss) is NaN or infinite, at `at` (e.g. "iteration 7"): the
+/// training diverged, and going on would only write NaN metrics and policies. Checkpoints written
+/// before stay as they are.
+pub fn ensure_finite(name: &str, value: f64, at: &str) -> Result<()> {
+    if !value.is_finite() {
+        bail!("{at}: {name} = {value}: the training diverged (a model, the policy or the critics produced NaN or inf); nothing of {at} was kept, the last checkpoint is the one before it");
+    }
+    Ok(())
+}

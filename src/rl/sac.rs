@@ -346,6 +346,7 @@ pub fn train_online_with(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir, obser
         }
         if step % spec.eval_every == 0 || step == spec.total_steps {
             let res = evaluate(&mut eval_env, &mut ContextActor::new(&sac, task, spec.device), spec.eval_episodes, spec.seed + 10_000)?;
+            super::ensure_finite("critic_loss", last.critic_loss, &format!("env step {step}"))?;
             log_eval(&mut metrics, &mut report, &res, spec.threshold, start, sac.updates as usize)?;
             metrics.log("train", &record! {"env_step" => step, "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "actor_loss" => last.actor_loss, "alpha" => last.alpha, "entropy" => last.entropy})?;
             if observer.evaluated(&sac, step, &res)? {

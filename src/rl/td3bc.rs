@@ -329,6 +329,7 @@ pub fn train_offline(data: &OfflineTensors, action_bound: f64, cfg: &Td3BcConfig
         report.final_critic_loss = stats.critic_loss;
         report.final_bc_mse = bc_mse;
         if step % cfg.log_every.max(1) == 0 || step == steps {
+            super::ensure_finite("critic_loss", stats.critic_loss, &format!("update {step}"))?;
             metrics.log("train", &record! {"step" => step, "critic_loss" => stats.critic_loss, "q_mean" => stats.q_mean, "actor_loss" => stats.actor_loss, "bc_mse" => bc_mse, "lambda" => stats.lambda})?;
         }
         if let Some(ev) = eval.as_mut() {
