@@ -650,7 +650,7 @@ pub fn scaling(config: &Config, repeats: usize, device: Device, dir: &RunDir) ->
     let plots = dir.path.join("plots");
     for (what, series) in [("generation", gen_series), ("policy", pol_series)] {
         let spec = json!({"title": format!("ReDM {what} epoch, {}", config.run.task), "xlabel": "value / default", "ylabel": "seconds per epoch", "logx": true, "series": series});
-        crate::experiments::plot(&spec, &plots.join(format!("scaling_{what}.png")))?;
+        crate::run::plot(&spec, &plots.join(format!("scaling_{what}.png")))?;
     }
     println!("{md}\nwritten to {}", dir.path.display());
     Ok(())

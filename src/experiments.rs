@@ -139,19 +139,6 @@ fn mean_std(xs: &[f64]) -> (f64, f64) {
     (m, (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt())
 }
 
-/// Draws a PNG from a plot spec with `scripts/plot.py` (spec kept next to it as JSON).
-pub fn plot(spec: &serde_json::Value, png: &Path) -> Result<()> {
-    let spec_path = png.with_extension("json");
-    write_json(&spec_path, spec)?;
-    let python = crate::gym::venv_python()?;
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/plot.py");
-    let out = std::process::Command::new(&python).args([script]).arg(&spec_path).arg(png).output().with_context(|| format!("running {script}"))?;
-    if !out.status.success() {
-        bail!("{script} failed: {}", String::from_utf8_lossy(&out.stderr));
-    }
-    Ok(())
-}
-
 /// Evaluation curve (env_step, eval_return_mean) of one seed's metrics.jsonl.
 fn eval_curve(dir: &Path) -> Result<(Vec<f64>, Vec<f64>)> {
     let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
@@ -227,7 +214,7 @@ fn online(name: &str, config: &Config, args: &ExperimentArgs, device: Device) ->
     }
     write_json(&exp.path.join("summary.json"), &json!({"experiment": name, "task": task.name(), "env_steps": total, "seeds": args.seeds, "runs": rows.iter().map(|(s, r)| json!({"seed": s, "report": r})).collect::<Vec<_>>()}))?;
     write_summary(&exp.path, &md)?;
-    plot(&json!({"title": format!("{name}: {}", task.gym_id()), "xlabel": "env steps", "ylabel": "eval return", "series": series}), &exp.path.join("plots").join("learning_curve.png"))?;
+    run::plot(&json!({"title": format!("{name}: {}", task.gym_id()), "xlabel": "env steps", "ylabel": "eval return", "series": series}), &exp.path.join("plots").join("learning_curve.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }
@@ -346,7 +333,7 @@ fn dynamics_fit(config: &Config, args: &ExperimentArgs, device: Device) -> Resul
     md += "\nRollout error: mean over dimensions and trajectories of the squared error of the elites' mean prediction, in units of the data's per-dimension state std, after k open-loop steps with the real actions.\n";
     write_json(&exp.path.join("summary.json"), &json!({"experiment": "dynamics-fit", "task": task.name(), "transitions": n, "runs": rows}))?;
     write_summary(&exp.path, &md)?;
-    plot(&json!({"title": format!("open-loop rollout error, {}", task.gym_id()), "xlabel": "rollout step", "ylabel": "MSE (standardised state)", "logy": true, "series": curves}), &exp.path.join("plots").join("rollout_error.png"))?;
+    run::plot(&json!({"title": format!("open-loop rollout error, {}", task.gym_id()), "xlabel": "rollout step", "ylabel": "MSE (standardised state)", "logy": true, "series": curves}), &exp.path.join("plots").join("rollout_error.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }
@@ -758,23 +745,10 @@ fn eval_random(task: Task, param: f64, episodes: usize, seed: u64) -> Result<Eva
     evaluate(&mut env, &mut policy, episodes, seed)
 }
 
-/// One metric of a run's `stream` records in metrics.jsonl (records without it are skipped).
-fn stream_series(dir: &Path, stream: &str, key: &str) -> Result<Vec<f64>> {
-    let path = dir.join("metrics.jsonl");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let v: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))?;
-        if v["stream"] == stream && !v[key].is_null() {
-            out.push(v[key].as_f64().unwrap_or(f64::NAN));
-        }
-    }
-    Ok(out)
-}
 
 /// Per-iteration metric of a ReDM run.
 fn iteration_series(dir: &Path, key: &str) -> Result<Vec<f64>> {
-    stream_series(dir, "iteration", key)
+    run::stream_series(dir, "iteration", key)
 }
 
 fn mean_over(series: &[Vec<f64>]) -> Vec<f64> {
@@ -875,9 +849,9 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     );
     std::fs::write(exp.path.join("zero_data.csv"), &csv)?;
     write_summary(&exp.path, &md)?;
-    plot(&json!({"title": "Figure 1: relative performance of ReDM", "xlabel": "parameter index (see table)", "ylabel": "(ReDM - random) / (expert - random)", "series": fig1}), &exp.path.join("plots/figure1_relative_performance.png"))?;
-    plot(&json!({"title": "Figure 2: minimal model error", "xlabel": "candidate models", "ylabel": "min_M ||M(s,a) - s'||^2", "logy": true, "series": fig2}), &exp.path.join("plots/figure2_min_model_error.png"))?;
-    plot(&json!({"title": "Figure 11: ReDM learning curves (default parameter)", "xlabel": "candidate models", "ylabel": "real return", "series": fig11}), &exp.path.join("plots/figure11_learning_curves.png"))?;
+    run::plot(&json!({"title": "Figure 1: relative performance of ReDM", "xlabel": "parameter index (see table)", "ylabel": "(ReDM - random) / (expert - random)", "series": fig1}), &exp.path.join("plots/figure1_relative_performance.png"))?;
+    run::plot(&json!({"title": "Figure 2: minimal model error", "xlabel": "candidate models", "ylabel": "min_M ||M(s,a) - s'||^2", "logy": true, "series": fig2}), &exp.path.join("plots/figure2_min_model_error.png"))?;
+    run::plot(&json!({"title": "Figure 11: ReDM learning curves (default parameter)", "xlabel": "candidate models", "ylabel": "real return", "series": fig11}), &exp.path.join("plots/figure11_learning_curves.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }
@@ -955,7 +929,7 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
     }
     let md = format!("# Ablation on InvertedPendulum (paper Section 4.2)\n\nSeeds {:?}{}.\n\n{md}", args.seeds, if args.quick { ", quick settings" } else { ", 10 candidates per run" });
     write_summary(&exp.path, &md)?;
-    plot(&json!({"title": "Figure 6: sorted (return in candidate - real return)", "xlabel": "candidate (sorted)", "ylabel": "relative performance", "series": fig6}), &exp.path.join("plots/figure6_relative_performance.png"))?;
+    run::plot(&json!({"title": "Figure 6: sorted (return in candidate - real return)", "xlabel": "candidate (sorted)", "ylabel": "relative performance", "series": fig6}), &exp.path.join("plots/figure6_relative_performance.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }
@@ -1053,7 +1027,7 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     );
     std::fs::write(exp.path.join("finetune.csv"), &csv)?;
     write_summary(&exp.path, &md)?;
-    plot(&json!({"title": format!("Figure 3: fine-tuning on {}", task.gym_id()), "xlabel": "real episodes", "ylabel": "return", "series": series}), &exp.path.join("plots/figure3_finetune.png"))?;
+    run::plot(&json!({"title": format!("Figure 3: fine-tuning on {}", task.gym_id()), "xlabel": "real episodes", "ylabel": "return", "series": series}), &exp.path.join("plots/figure3_finetune.png"))?;
     println!("{md}\nwritten to {}", exp.path.display());
     Ok(())
 }
@@ -1191,11 +1165,11 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
             };
             let rets: Vec<f64> = if run.cfg.offline.algo == crate::offline::OfflineAlgo::Td3bc {
                 let td3 = crate::offline::load_td3bc(&run.cfg, &run.dir, device)?;
-                curves.push(stream_series(&run.dir, "eval", "eval_return_mean")?);
+                curves.push(run::stream_series(&run.dir, "eval", "eval_return_mean")?);
                 eval_params.iter().map(|&p| eval_at(&mut crate::rl::td3bc::Td3BcActor(&td3), p)).collect::<Result<_>>()?
             } else {
                 let sac = rehearsal::load_policy(&run.cfg, &run.dir, device)?;
-                curves.push(stream_series(&run.dir, "epoch", "real_return_mean")?);
+                curves.push(run::stream_series(&run.dir, "epoch", "real_return_mean")?);
                 eval_params.iter().map(|&p| eval_at(&mut ContextActor::new(&sac, task, device), p)).collect::<Result<_>>()?
             };
             for (i, r) in rets.iter().enumerate() {
@@ -1236,7 +1210,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
         start.elapsed().as_secs_f64()
     );
     for (label, series) in &figures {
-        plot(&json!({"title": format!("{label}: real return during training (gravity 1.0)"), "xlabel": "epoch", "ylabel": "return", "series": series}), &exp.path.join(format!("plots/curve_{label}.png")))?;
+        run::plot(&json!({"title": format!("{label}: real return during training (gravity 1.0)"), "xlabel": "epoch", "ylabel": "return", "series": series}), &exp.path.join(format!("plots/curve_{label}.png")))?;
     }
     std::fs::write(exp.path.join(format!("{}.csv", name.replace('-', "_"))), &csv)?;
     write_summary(&exp.path, &md)?;

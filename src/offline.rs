@@ -310,7 +310,9 @@ pub fn train_td3bc(config: &Config, run: &RunDir, device: Device) -> Result<(Td3
     let mut env = GymEnv::for_task(task, config.run.param)?;
     let per_epoch = cfg.sac_updates_per_epoch.max(1) as i64;
     let eval = crate::rl::td3bc::OfflineEval { env: &mut env, episodes: config.eval.episodes, every: cfg.eval_every.max(1) as i64 * per_epoch, seed: config.run.seed + 10_000 };
-    crate::rl::td3bc::train_offline(&t, task.action_bound(), &config.td3bc, cfg.epochs as i64 * per_epoch, Some(eval), run)
+    let trained = crate::rl::td3bc::train_offline(&t, task.action_bound(), &config.td3bc, cfg.epochs as i64 * per_epoch, Some(eval), run)?;
+    crate::run::plot_metrics(&run.path, "returns", "td3bc: real return", ("update", "return"), false, &[crate::run::Curve { label: "real env", stream: "eval", x: "step", y: "eval_return_mean" }]);
+    Ok(trained)
 }
 
 /// The TD3+BC policy of a run directory written by [`train_td3bc`] (`config` is the run's).
@@ -467,6 +469,8 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         bar.inc(1);
     }
     bar.finish_and_clear();
+    let curve = |label, y| crate::run::Curve { label, stream: "epoch", x: "epoch", y };
+    crate::run::plot_metrics(&run.path, "returns", &format!("{}: return per epoch", cfg.algo.name()), ("epoch", "return"), false, &[curve("real env", "real_return_mean"), curve("in the models (H steps)", "model_return_mean")]);
     Ok(OfflineResult { sac, candidates, evals, run })
 }
 

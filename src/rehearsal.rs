@@ -1200,7 +1200,18 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     }
     bar.finish_and_clear();
     select_final_policy(config, &mut sac, &models, &run, &mut metrics, device)?;
+    plot_curves(&run.path);
     Ok(Trained { sac, models, run })
+}
+
+/// A run's curves per iteration: `plots/returns.png` (real return at `run.param` and the mean
+/// return in the candidates) and `plots/min_model_error.png` (the generated set against M^random,
+/// paper Figure 2).
+fn plot_curves(dir: &Path) {
+    use crate::run::{plot_metrics, Curve};
+    let curve = |label, y| Curve { label, stream: "iteration", x: "iteration", y };
+    plot_metrics(dir, "returns", "ReDM: return per iteration", ("iteration (candidate models)", "return"), false, &[curve("real env", "real_return_mean"), curve("in the candidates (H steps)", "model_return_mean")]);
+    plot_metrics(dir, "min_model_error", "minimal model error on the policy's real transitions", ("iteration (candidate models)", "min_M ||M(s,a) - s'||^2"), true, &[curve("generated set", "min_model_error"), curve("M^random", "min_model_error_random")]);
 }
 
 /// The set the policy rehearses in (and is scored and fine-tuned in): the candidates stacked,

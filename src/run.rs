@@ -446,3 +446,61 @@ mod tests {
         assert!(parse_device("gpu").unwrap_err().to_string().contains("gpu"));
     }
 }
+
+/// Draws a PNG from a plot spec with `scripts/plot.py` (spec kept next to it as JSON).
+pub fn plot(spec: &serde_json::Value, png: &Path) -> Result<()> {
+    let spec_path = png.with_extension("json");
+    write_json(&spec_path, spec)?;
+    let python = crate::gym::venv_python()?;
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/plot.py");
+    let out = std::process::Command::new(&python).args([script]).arg(&spec_path).arg(png).output().with_context(|| format!("running {script}"))?;
+    if !out.status.success() {
+        bail!("{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    Ok(())
+}
+
+/// One metric of a run's `stream` records in metrics.jsonl (records without it are skipped).
+pub fn stream_series(dir: &Path, stream: &str, key: &str) -> Result<Vec<f64>> {
+    Ok(stream_xy(dir, stream, key, key)?.1)
+}
+
+/// (x, y) of a run's `stream` records in metrics.jsonl that have `y` (a record without it, e.g.
+/// an epoch that was not evaluated, is skipped).
+pub fn stream_xy(dir: &Path, stream: &str, x: &str, y: &str) -> Result<(Vec<f64>, Vec<f64>)> {
+    let path = dir.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let (mut xs, mut ys) = (Vec::new(), Vec::new());
+    for (i, line) in text.lines().enumerate() {
+        let v: Value = serde_json::from_str(line).with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))?;
+        if v["stream"] == stream && !v[y].is_null() {
+            xs.push(v[x].as_f64().unwrap_or(f64::NAN));
+            ys.push(v[y].as_f64().unwrap_or(f64::NAN));
+        }
+    }
+    Ok((xs, ys))
+}
+
+/// A curve of a run's plot: `y` of the metrics stream `stream` against its `x`.
+pub struct Curve {
+    pub label: &'static str,
+    pub stream: &'static str,
+    pub x: &'static str,
+    pub y: &'static str,
+}
+
+/// Draws `DIR/plots/<name>.png` from the run's metrics. A run's results are written before its
+/// plots, so a failure to draw (no matplotlib, say) is a warning, not an error.
+pub fn plot_metrics(dir: &Path, name: &str, title: &str, (xlabel, ylabel): (&str, &str), logy: bool, curves: &[Curve]) {
+    let drawn = (|| -> Result<()> {
+        let series = curves.iter().map(|c| stream_xy(dir, c.stream, c.x, c.y).map(|xy| (c.label, xy))).collect::<Result<Vec<_>>>()?;
+        if series.iter().all(|(_, (x, _))| x.is_empty()) {
+            return Ok(()); // nothing logged to draw (e.g. no real-env evaluation)
+        }
+        let series: Vec<Value> = series.into_iter().map(|(label, (x, y))| serde_json::json!({"label": label, "x": x, "y": y})).collect();
+        plot(&serde_json::json!({"title": title, "xlabel": xlabel, "ylabel": ylabel, "logy": logy, "series": series}), &dir.join("plots").join(format!("{name}.png")))
+    })();
+    if let Err(e) = drawn {
+        eprintln!("warning: {}: plots/{name}.png not drawn: {e:#}", dir.display());
+    }
+}

@@ -44,6 +44,9 @@ fn each_offline_algorithm_trains_on_collected_data() {
         assert!(seconds("rollout_seconds").iter().chain(&seconds("update_seconds")).all(|&t| t > 0.0), "{algo}: {csv}");
         assert!(seconds("gen_seconds").iter().all(|&t| (t > 0.0) == (algo == "redm-o")), "{algo}: {csv}");
         assert!(run.join("export/policy.pt").exists() && run.join("dynamics.csv").exists());
+        // Its curves are drawn from the metrics: both series, one point per epoch in the models.
+        let spec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("plots/returns.json")).unwrap()).unwrap();
+        assert!(run.join("plots/returns.png").exists() && spec["series"][1]["y"].as_array().unwrap().len() == 2, "{algo}: {spec}");
         // The ensemble fit logs every epoch as it goes (dynamics.max_epochs = 2 here).
         let epochs = std::fs::read_to_string(run.join("dynamics_epoch.csv")).unwrap();
         assert_eq!(epochs.lines().count(), 3, "{algo}: {epochs}");

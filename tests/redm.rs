@@ -479,6 +479,12 @@ fn best_in_candidates_keeps_the_best_scoring_snapshot() {
     let policy = std::fs::read(run.join("checkpoints/policy.safetensors")).unwrap();
     assert_eq!(policy, std::fs::read(run.join(format!("checkpoints/snapshots/policy_{best:03}.safetensors"))).unwrap(), "selected {best} of {scores:?}");
     assert!(run.join("export/policy.pt").exists());
+    // The run's curves per iteration, drawn from its metrics; without real-env evaluation
+    // (eval_every = 0) there is no real return and no model error to draw.
+    let spec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("plots/returns.json")).unwrap()).unwrap();
+    assert_eq!(spec["series"][1]["x"], serde_json::json!([1.0, 2.0, 3.0]), "{spec}");
+    assert_eq!(spec["series"][0]["x"], serde_json::json!([]), "{spec}");
+    assert!(run.join("plots/returns.png").exists() && !run.join("plots/min_model_error.png").exists());
 }
 
 /// A run whose critics diverge (an absurd learning rate) stops at the iteration where the loss
