@@ -12,6 +12,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 
 def main():
@@ -25,6 +26,10 @@ def main():
             lo = [y - e for y, e in zip(s["y"], s["yerr"])]
             hi = [y + e for y, e in zip(s["y"], s["yerr"])]
             ax.fill_between(s["x"], lo, hi, color=line.get_color(), alpha=0.2)
+    xs = [x for s in spec["series"] for x in s["x"]]
+    if xs and all(float(x).is_integer() for x in xs) and not spec.get("logx"):
+        # Iterations, epochs, episodes: no fractional ticks.
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     if spec.get("logx"):
         ax.set_xscale("log")
     if spec.get("logy"):
