@@ -745,7 +745,6 @@ fn eval_random(task: Task, param: f64, episodes: usize, seed: u64) -> Result<Eva
     evaluate(&mut env, &mut policy, episodes, seed)
 }
 
-
 /// Per-iteration metric of a ReDM run.
 fn iteration_series(dir: &Path, key: &str) -> Result<Vec<f64>> {
     run::stream_series(dir, "iteration", key)
@@ -965,7 +964,7 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
     // Every fine-tuning run is a `redm finetune` job of the rehearsed run, after the rehearsals;
     // all are checked before anything trains.
     let mut tunes = Vec::new();
-    let mut where_ = Vec::new();
+    let mut tuned = Vec::new();
     let mut settings = None;
     for (&seed, (rehearsed_cfg, rehearsed_dir)) in args.seeds.iter().zip(&rehearsed) {
         let rehearsed_dir = rehearsed_dir.to_str().with_context(|| format!("{}: not a UTF-8 path", rehearsed_dir.display()))?;
@@ -984,13 +983,13 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
                 let command: &[&str] = if method == "scratch" { &["finetune", rehearsed_dir, "--scratch"] } else { &["finetune", rehearsed_dir] };
                 let progress = Progress { file: "finetune.csv", column: "episodes", total: cfg.finetune.episodes as u64, unit: "episodes" };
                 tunes.push(Job::new(&label, &cfg, &dir, command, false, progress)?);
-                where_.push((i, j, label, dir));
+                tuned.push((i, j, label, dir));
             }
         }
     }
     train_all(&runs, config.run.threads, args.jobs)?;
     run_jobs(&tunes, config.run.threads, args.jobs)?;
-    for (i, j, label, dir) in where_ {
+    for (i, j, label, dir) in tuned {
         let points = crate::finetune::read_points(&dir)?;
         eprintln!("{label}: {:?}", points.iter().map(|q| q.return_mean).collect::<Vec<_>>());
         results[i][j].push(points);
