@@ -58,7 +58,7 @@ impl ExperimentArgs {
 
     fn resumed(dir: &Path, kind: &str) -> Result<RunDir> {
         let meta = dir.join("run.json");
-        let run = read_json(&meta).with_context(|| format!("--resume {}: expected the directory of a `redm experiment`", dir.display()))?;
+        let run = run::read_json(&meta).with_context(|| format!("--resume {}: expected the directory of a `redm experiment`", dir.display()))?;
         if run["algo"] != kind {
             bail!("--resume {}: the directory of `{}` (algo in {}), not of `{kind}`", dir.display(), run["algo"].as_str().unwrap_or("?"), meta.display());
         }
@@ -139,20 +139,6 @@ fn mean_std(xs: &[f64]) -> (f64, f64) {
     (m, (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt())
 }
 
-/// Evaluation curve (env_step, eval_return_mean) of one seed's metrics.jsonl.
-fn eval_curve(dir: &Path) -> Result<(Vec<f64>, Vec<f64>)> {
-    let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
-    let (mut x, mut y) = (vec![], vec![]);
-    for line in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(line)?;
-        if let (Some(s), Some(r)) = (v["env_step"].as_f64(), v["eval_return_mean"].as_f64()) {
-            x.push(s);
-            y.push(r);
-        }
-    }
-    Ok((x, y))
-}
-
 /// Online SAC or PPO through the bridge, one run per seed, learning curves and a summary table.
 fn online(name: &str, config: &Config, args: &ExperimentArgs, device: Device) -> Result<()> {
     let task = config.run.task;
@@ -182,7 +168,7 @@ fn online(name: &str, config: &Config, args: &ExperimentArgs, device: Device) ->
             _ => ppo::train_online(&spec, &cfg.ppo, &dir)?,
         };
         eprintln!("{name} {task} seed {seed}: final eval {:.1} ± {:.1}, best {:.1}, {:.0} s", report.final_eval_mean, report.final_eval_std, report.best_eval_mean, report.wall_s);
-        let (x, y) = eval_curve(&dir.path)?;
+        let (x, y) = run::stream_xy(&dir.path, "eval", "env_step", "eval_return_mean")?;
         series.push(json!({"label": format!("seed {seed}"), "x": x, "y": y}));
         rows.push((seed, report));
     }
@@ -351,7 +337,7 @@ fn quick_overrides() -> Vec<Override> {
 /// says that its wall time is this invocation's.
 fn write_summary(dir: &Path, md: &str) -> Result<()> {
     let now: Vec<String> = std::env::args().skip(1).collect();
-    let run = read_json(&dir.join("run.json"))?;
+    let run = run::read_json(&dir.join("run.json"))?;
     let started = started_argv(&run);
     let first = if started != now {
         format!(", continuing `redm {}` (started {}; the wall time above is this invocation's, the runs' own are in their job.json)", command_line(&started), run["started_utc"].as_str().unwrap_or("?"))
@@ -524,12 +510,12 @@ impl Job {
 /// what `redm train` with its config gives alone, whatever runs beside it: LibTorch's random
 /// generator and thread pool belong to the process. After a failed job no new one starts; the
 /// error names the first that failed (finished runs stay on disk).
-fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<()> {
+fn run_jobs(jobs: &[Job], parallel: usize) -> Result<()> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     // The running image itself (Linux), which stays valid when a rebuild replaces the file.
     let exe = if cfg!(target_os = "linux") { PathBuf::from("/proc/self/exe") } else { std::env::current_exe().context("locating the redm executable")? };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = if threads == 0 { cores } else { threads };
+    let threads = jobs.iter().map(|j| if j.threads == 0 { cores } else { j.threads }).max().unwrap_or(1);
     if parallel > 1 && parallel * threads > cores {
         eprintln!("warning: --jobs {parallel} x {threads} LibTorch threads on {cores} cores; `--threads {}` avoids oversubscribing them", (cores / parallel).max(1));
     }
@@ -574,7 +560,7 @@ fn run_jobs(jobs: &[Job], threads: usize, parallel: usize) -> Result<()> {
 /// and whether that attempt resumed a killed one.
 fn job_record(dir: &Path) -> Result<serde_json::Value> {
     let path = dir.join("job.json");
-    let record = read_json(&path)?;
+    let record = run::read_json(&path)?;
     if !record["wall_s"].is_number() {
         bail!("{}: no wall_s (expected the record `redm experiment` writes when a job finishes)", path.display());
     }
@@ -582,8 +568,8 @@ fn job_record(dir: &Path) -> Result<serde_json::Value> {
 }
 
 /// Trains `runs`, each a `redm train` job ([`run_jobs`]).
-fn train_all(runs: &[TrainJob], threads: usize, parallel: usize) -> Result<()> {
-    run_jobs(&runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, threads, parallel)
+fn train_all(runs: &[TrainJob], parallel: usize) -> Result<()> {
+    run_jobs(&runs.iter().map(Job::train).collect::<Result<Vec<_>>>()?, parallel)
 }
 
 /// One job in a child process, its progress on `bar`; returns its wall time and marks it
@@ -719,7 +705,7 @@ impl Expert {
             return Ok(r);
         }
         let path = self.dir.join("report.json");
-        let report = read_json(&path)?;
+        let report = run::read_json(&path)?;
         let r = report["final_eval_mean"].as_f64().with_context(|| format!("{}: no final_eval_mean", path.display()))?;
         let dir = self.file.parent().expect("a cache entry has a folder");
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -784,7 +770,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     for e in &experts {
         jobs.extend(e.job()?);
     }
-    run_jobs(&jobs, config.run.threads, args.jobs)?;
+    run_jobs(&jobs, args.jobs)?;
     let training_wall = start.elapsed().as_secs_f64();
     // Each run's policy and candidates are loaded when its turn comes, not all at once.
     let mut finished = runs.iter();
@@ -881,7 +867,7 @@ fn ablation(config: &Config, overrides: &[Override], args: &ExperimentArgs, devi
             jobs.push(TrainJob { label: format!("ablation {name} seed {seed}"), cfg: task_config(task, &ov, args, seed)?, dir: exp.path.join(name).join(format!("seed_{seed}")) });
         }
     }
-    train_all(&jobs, config.run.threads, args.jobs)?;
+    train_all(&jobs, args.jobs)?;
     let mut finished = jobs.iter();
     for name in names {
         let (mut finals, mut in_models, mut real_short) = (vec![], vec![], vec![]);
@@ -987,8 +973,8 @@ fn finetune_experiment(config: &Config, overrides: &[Override], args: &Experimen
             }
         }
     }
-    train_all(&runs, config.run.threads, args.jobs)?;
-    run_jobs(&tunes, config.run.threads, args.jobs)?;
+    train_all(&runs, args.jobs)?;
+    run_jobs(&tunes, args.jobs)?;
     for (i, j, label, dir) in tuned {
         let points = crate::finetune::read_points(&dir)?;
         eprintln!("{label}: {:?}", points.iter().map(|q| q.return_mean).collect::<Vec<_>>());
@@ -1048,7 +1034,7 @@ fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, 
     let subsets: Vec<usize> = sizes.iter().copied().filter(|&k| k > 0).collect();
     let settings = json!({"seed": seed, "param": 1.0, "collect": base.collect});
     if marker.exists() && file.exists() {
-        let record = read_json(&marker)?;
+        let record = run::read_json(&marker)?;
         if record["settings"] != settings {
             bail!("{}: {} was collected with {} but this table asks for {}; resume with the command line that started the experiment (above)", file.display(), marker.display(), record["settings"], settings);
         }
@@ -1071,12 +1057,6 @@ fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, 
     let collected = crate::collect::collect(&cfg, kind, Some(&file), &subsets, device)?;
     write_json(&marker, &json!({"file": collected.file, "subsets": collected.subsets, "settings": settings, "collected_in": collected.run.path}))?;
     Ok(())
-}
-
-/// A JSON file, or an error naming it.
-fn read_json(path: &Path) -> Result<serde_json::Value> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
 }
 
 /// The offline tables of paper Section 4.3, one mechanism for both:
@@ -1145,7 +1125,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
     for (task, kind, base) in &datasets {
         dataset(&exp, *task, *kind, base, args.seeds[0], &sizes, device)?;
     }
-    run_jobs(&jobs, config.run.threads, args.jobs)?;
+    run_jobs(&jobs, args.jobs)?;
     let mut figures: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
     let mut finished = runs.iter();
     for (task, label, kind, size, algo) in rows {

@@ -114,8 +114,7 @@ pub const POINTS_FILE: &str = "points.json";
 /// The points a finished fine-tuning run in `dir` wrote ([`POINTS_FILE`]).
 pub fn read_points(dir: &std::path::Path) -> Result<Vec<FinetunePoint>> {
     let path = dir.join(POINTS_FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {} (written when a fine-tuning run finishes)", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: expected a list of fine-tuning evaluations", path.display()))
+    serde_json::from_value(crate::run::read_json(&path)?).with_context(|| format!("{}: expected a list of fine-tuning evaluations", path.display()))
 }
 
 /// One episode with the stochastic policy and its context window: (s, a, r, s', terminated).

@@ -218,6 +218,12 @@ pub fn cache_entry(runs_dir: &Path, task: &str, kind: &str, prefix: &str, key: &
     (file, entry)
 }
 
+/// A JSON file, or an error naming it.
+pub fn read_json(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
+}
+
 pub fn write_json(path: &Path, value: &Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     crate::checkpoint::write_atomic(path, (text + "\n").as_bytes())
