@@ -1133,10 +1133,10 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
         let mut curves: Vec<Vec<f64>> = Vec::new();
         let mut scores: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];
         let mut returns: Vec<Vec<f64>> = vec![vec![]; eval_params.len()];
-        let mut every = 1;
+        // The epochs evaluated (the same for every seed of a row).
+        let mut epochs = Vec::new();
         for &seed in &args.seeds {
             let run = finished.next().expect("one run per row and seed");
-            every = run.cfg.offline.eval_every.max(1);
             let episodes = run.cfg.eval.episodes;
             let eval_at = |actor: &mut dyn crate::eval::Actor, param: f64| -> Result<f64> {
                 let mut env = GymEnv::for_task(task, Some(param))?;
@@ -1144,11 +1144,15 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
             };
             let rets: Vec<f64> = if run.cfg.offline.algo == crate::offline::OfflineAlgo::Td3bc {
                 let td3 = crate::offline::load_td3bc(&run.cfg, &run.dir, device)?;
-                curves.push(run::stream_series(&run.dir, "eval", "eval_return_mean")?);
+                let (steps, y) = run::stream_xy(&run.dir, "eval", "step", "eval_return_mean")?;
+                epochs = steps.iter().map(|s| s / run.cfg.offline.sac_updates_per_epoch.max(1) as f64).collect();
+                curves.push(y);
                 eval_params.iter().map(|&p| eval_at(&mut crate::rl::td3bc::Td3BcActor(&td3), p)).collect::<Result<_>>()?
             } else {
                 let sac = rehearsal::load_policy(&run.cfg, &run.dir, device)?;
-                curves.push(run::stream_series(&run.dir, "epoch", "real_return_mean")?);
+                let (x, y) = run::stream_xy(&run.dir, "epoch", "epoch", "real_return_mean")?;
+                epochs = x;
+                curves.push(y);
                 eval_params.iter().map(|&p| eval_at(&mut ContextActor::new(&sac, task, device), p)).collect::<Result<_>>()?
             };
             for (i, r) in rets.iter().enumerate() {
@@ -1158,7 +1162,7 @@ fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args:
             eprintln!("{}: returns {rets:?}", run.label);
         }
         let y = mean_over(&curves);
-        figures.entry(label.clone()).or_default().push(json!({"label": algo, "x": (1..=y.len()).map(|i| i * every).collect::<Vec<_>>(), "y": y}));
+        figures.entry(label.clone()).or_default().push(json!({"label": algo, "x": epochs[..y.len()], "y": y}));
         let mut cells = Vec::new();
         for (i, &p) in eval_params.iter().enumerate() {
             let (m, sd) = mean_std(&scores[i]);
