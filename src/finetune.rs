@@ -71,7 +71,7 @@ pub fn finetune(config: &Config, sac: &mut Sac, models: Option<&GaussianEnsemble
     let mut points = Vec::new();
     let mut env_steps = 0;
     let mut eval = |sac: &Sac, episodes: usize, env_steps: usize, points: &mut Vec<FinetunePoint>| -> Result<()> {
-        let res = evaluate(&mut eval_env, &mut ContextActor::new(sac, task, device), config.eval.episodes, config.run.seed + 10_000)?;
+        let res = sac.with_average(|sac| evaluate(&mut eval_env, &mut ContextActor::new(sac, task, device), config.eval.episodes, config.run.seed + 10_000))?;
         metrics.log("finetune", &record! {"episodes" => episodes, "env_steps" => env_steps, "return_mean" => res.mean, "return_std" => res.std, "updates" => sac.updates, "wall_s" => start.elapsed().as_secs_f64()})?;
         points.push(FinetunePoint { episodes, env_steps, return_mean: res.mean, return_std: res.std });
         Ok(())
@@ -104,6 +104,7 @@ pub fn finetune(config: &Config, sac: &mut Sac, models: Option<&GaussianEnsemble
     }
     bar.finish_and_clear();
     sac.save(&run.path.join("checkpoints").join("policy.safetensors"))?;
+    sac.adopt_average();
     crate::run::write_json(&run.path.join(POINTS_FILE), &serde_json::to_value(&points)?)?;
     Ok(points)
 }

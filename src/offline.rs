@@ -450,7 +450,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         let mut rec = record! {"epoch" => epoch, "models" => set.members, "model_return_mean" => mean(&returns.task), "model_return_trained_mean" => mean(&returns.trained), "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "alpha" => last.alpha, "gen_seconds" => gen_seconds, "rollout_seconds" => rollout_seconds, "update_seconds" => update_seconds, "wall_s" => start.elapsed().as_secs_f64(), "peak_rss_mib" => crate::run::peak_rss_mib()};
         if epoch % cfg.eval_every.max(1) == 0 || epoch == cfg.epochs {
             let clock = Instant::now();
-            let res = evaluate(&mut eval_env, &mut ContextActor::new(&sac, task, device), config.eval.episodes, config.run.seed + 10_000)?;
+            let res = sac.with_average(|sac| evaluate(&mut eval_env, &mut ContextActor::new(sac, task, device), config.eval.episodes, config.run.seed + 10_000))?;
             rec.insert("real_return_mean".into(), res.mean.into());
             rec.insert("real_return_std".into(), res.std.into());
             if let Ok(score) = datasets::normalized_score(task.name(), res.mean) {
@@ -471,6 +471,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     bar.finish_and_clear();
     let curve = |label, y| crate::run::Curve { label, stream: "epoch", x: "epoch", y };
     crate::run::plot_metrics(&run.path, "returns", &format!("{}: return per epoch", cfg.algo.name()), ("epoch", "return"), false, &[curve("real env", "real_return_mean"), curve("in the models (H steps)", "model_return_mean")]);
+    sac.adopt_average();
     Ok(OfflineResult { sac, candidates, evals, run })
 }
 

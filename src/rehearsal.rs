@@ -1121,10 +1121,11 @@ pub fn new_policy(config: &Config, device: Device) -> Result<Sac> {
 }
 
 /// The final policy of a finished run directory (`checkpoints/policy.safetensors`), built by
-/// [`new_policy`] from the run's config.
+/// [`new_policy`] from the run's config: the deployed one (averaged with `sac.average_tau`).
 pub fn load_policy(config: &Config, run_dir: &Path, device: Device) -> Result<Sac> {
     let mut sac = new_policy(config, device)?;
     sac.load(&run_dir.join("checkpoints").join("policy.safetensors"))?;
+    sac.adopt_average();
     Ok(sac)
 }
 
@@ -1177,13 +1178,15 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
             "critic_loss" => pol.critic_loss, "actor_loss" => pol.actor_loss, "alpha" => pol.alpha, "policy_seconds" => pol.seconds,
         };
         if let Some(env) = eval_env.as_mut().filter(|_| (k + 1) % cfg.eval_every == 0 || k + 1 == cfg.e_total) {
-            let mut actor = ContextActor::new(&sac, task, device);
-            let res = evaluate(env, &mut actor, config.eval.episodes, config.run.seed + 10_000)?;
+            let (res, transitions) = sac.with_average(|sac| -> Result<_> {
+                let mut actor = ContextActor::new(sac, task, device);
+                Ok((evaluate(env, &mut actor, config.eval.episodes, config.run.seed + 10_000)?, actor.transitions))
+            })?;
             let random_stack = rehearsal_set(&random_models, cfg)?;
             rec.insert("real_return_mean".into(), res.mean.into());
             rec.insert("real_return_std".into(), res.std.into());
-            rec.insert("min_model_error".into(), minimal_model_error(&stacked, &actor.transitions, task, device).into());
-            rec.insert("min_model_error_random".into(), minimal_model_error(&random_stack, &actor.transitions, task, device).into());
+            rec.insert("min_model_error".into(), minimal_model_error(&stacked, &transitions, task, device).into());
+            rec.insert("min_model_error_random".into(), minimal_model_error(&random_stack, &transitions, task, device).into());
             bar.set_message(format!("real return {:.1}", res.mean));
         }
         rec.insert("wall_s".into(), start.elapsed().as_secs_f64().into());
@@ -1200,6 +1203,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     }
     bar.finish_and_clear();
     select_final_policy(config, &mut sac, &models, &run, &mut metrics, device)?;
+    sac.adopt_average();
     plot_curves(&run.path);
     Ok(Trained { sac, models, run })
 }
@@ -1242,6 +1246,7 @@ fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsembl
             continue; // a run started before snapshots existed
         }
         candidate.load(&path)?;
+        candidate.adopt_average();
         tch::manual_seed(config.run.seed as i64 * 1_000_003 - 3);
         let returns = returns_in_models(&set, &candidate, task, &starts, cfg.selection_horizon);
         let mean_return = mean(&returns);

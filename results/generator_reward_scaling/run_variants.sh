@@ -17,7 +17,8 @@
 # and redm.generator.target_kl = 0.02 without an adaptive rate: generation's PPO within its trust
 # region, session 33), adaptive (redm.generator.lr = 1e-3 as the start of
 # redm.generator.desired_kl = 0.01's adaptive rate, target_kl as configured; session 34), kl-s34
-# (kl rerun in session 34 on another machine).
+# (kl rerun in session 34 on another machine), avg / avg1 (sac.average_tau = 0.005 / 0.001: the
+# deployed policy is a Polyak average of the actor and encoder weights; training is unchanged, session 42).
 # Every evaluation is 10 episodes. JOBS lists "variant seed" pairs (default norm and rc5 x 0-4).
 # Two workers share a job queue; every finished job appends its rows to runs_pending.csv and its
 # iteration.csv to iterations/, so a cut-off keeps what finished.
@@ -49,7 +50,7 @@ case $task in
   acrobot) config=configs/acrobot_random_models.toml; params=(0.15 0.2 0.25 0.3 0.4); eval_base=20000; tag=acrobot_generated;;
 esac
 [ -f "$queue" ] || if [ -n "${JOBS:-}" ]; then tr ',' '\n' <<< "$JOBS"; else for s in 0 1 2 3 4; do for v in norm rc5; do echo "$v $s"; done; done; fi > "$queue"
-redm="$root/target/release/redm"; bin=$(git -C "$root" rev-parse --short HEAD)
+redm=${REDM:-$root/target/release/redm}; bin=$(git -C "$root" rev-parse --short HEAD)
 machine="$(grep -m1 'model name' /proc/cpuinfo | sed 's/.*: //;s/(R)//g;s/ Processor//') $(nproc)-core"
 job() {
   local v=$1 s=$2 dir="$runs/$1_s$2" extra=()
@@ -63,7 +64,9 @@ job() {
     kl|kl-s34) extra=(--set redm.generator.lr=1e-4 --set redm.generator.target_kl=0.02)
       grep -q '^desired_kl' "$root/$config" && extra+=(--set redm.generator.desired_kl=);;
     adaptive) extra=(--set redm.generator.lr=1e-3 --set redm.generator.desired_kl=0.01);;
-    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl, kl-s34 or adaptive, not $v" >&2; return 1;;
+    avg) extra=(--set sac.average_tau=0.005);;
+    avg1) extra=(--set sac.average_tau=0.001);;
+    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl, kl-s34, adaptive, avg or avg1, not $v" >&2; return 1;;
   esac
   local t0=$SECONDS eval_seed=$((eval_base + s))
   "$redm" train --task "$task" --seed "$s" --threads 1 --config "$root/$config" \

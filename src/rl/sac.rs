@@ -45,6 +45,11 @@ pub struct SacConfig {
     /// Tune α (from 1) towards the target entropy -|A|; otherwise α stays at `alpha`.
     pub autotune: bool,
     pub alpha: f64,
+    /// Polyak rate of the deployed policy: with τ > 0 an average of the actor's and the context
+    /// encoder's weights follows every actor update (avg ← avg + τ (θ − avg)), and evaluation,
+    /// exports and the finished run's policy use it while training goes on with θ (not in SAC or
+    /// the paper: it damps the policy's swings between nearby updates). 0 = the last weights.
+    pub average_tau: f64,
 }
 
 impl Default for SacConfig {
@@ -61,6 +66,7 @@ impl Default for SacConfig {
             buffer_size: 1_000_000,
             autotune: true,
             alpha: 0.2,
+            average_tau: 0.0,
         }
     }
 }
@@ -100,6 +106,10 @@ pub struct Sac {
     /// Bounds of the soft TD target (MAPLE's Q-target clip, set by the offline trainer); None:
     /// unclipped, as in CleanRL.
     pub target_clip: Option<(f64, f64)>,
+    /// The deployed policy's averaged weights (`average_tau` > 0; empty otherwise) as
+    /// `actor.*` / `encoder.*`, and each one's live variable.
+    average_vs: nn::VarStore,
+    average: Vec<(Tensor, Tensor)>,
 }
 
 impl Sac {
@@ -120,6 +130,15 @@ impl Sac {
         target_vs.copy(&critic_vs)?;
         // CleanRL starts a tuned temperature at α = 1 (log α = 0); a fixed one is `alpha`.
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], nn::Init::Const(if cfg.autotune { 0.0 } else { cfg.alpha.ln() }));
+        let average_vs = nn::VarStore::new(device);
+        let mut average = Vec::new();
+        if cfg.average_tau > 0.0 {
+            let encoder_vars = critic_vs.variables().into_iter().filter(|(name, _)| name.starts_with("encoder."));
+            let live = actor_vs.variables().into_iter().map(|(name, t)| (format!("actor.{name}"), t)).chain(encoder_vars);
+            for (name, t) in live {
+                average.push((copy_var(average_vs.root(), &name, &t), t));
+            }
+        }
         Ok(Sac {
             actor_opt: Adam::for_stores(&[&actor_vs], AdamConfig::lr(cfg.policy_lr))?,
             critic_opt: Adam::for_stores(&[&critic_vs], AdamConfig::lr(cfg.q_lr))?,
@@ -141,7 +160,53 @@ impl Sac {
             context_len: encoder.map(|e| e.context_len).unwrap_or(0),
             updates: 0,
             target_clip: None,
+            average_vs,
+            average,
         })
+    }
+
+    /// Runs `f` on the deployed policy: with `average_tau` > 0 the averaged weights stand in for
+    /// the live ones during `f` and are swapped back after it (exactly); otherwise `f(self)`.
+    pub fn with_average<T>(&self, f: impl FnOnce(&Sac) -> T) -> T {
+        if self.average.is_empty() {
+            return f(self);
+        }
+        let live: Vec<Tensor> = tch::no_grad(|| self.average.iter().map(|(avg, var)| {
+            let kept = var.copy();
+            var.shallow_clone().copy_(avg);
+            kept
+        }).collect());
+        let out = f(self);
+        tch::no_grad(|| {
+            for ((_, var), kept) in self.average.iter().zip(&live) {
+                var.shallow_clone().copy_(kept);
+            }
+        });
+        out
+    }
+
+    /// Makes the deployed policy the live one for good (a finished run's policy, an export, the
+    /// start of fine-tuning); a no-op without `average_tau`.
+    pub fn adopt_average(&mut self) {
+        tch::no_grad(|| {
+            for (avg, var) in &self.average {
+                var.shallow_clone().copy_(avg);
+            }
+        });
+    }
+
+    /// avg ← avg + τ (θ − avg) for trained weights; fixed ones (the encoder's fitted input
+    /// scaler) are copied.
+    fn update_average(&self, tau: f64) {
+        tch::no_grad(|| {
+            for (avg, var) in &self.average {
+                if var.requires_grad() {
+                    let _ = avg.shallow_clone().lerp_(var, tau);
+                } else {
+                    avg.shallow_clone().copy_(var);
+                }
+            }
+        });
     }
 
     pub fn alpha(&self) -> f64 {
@@ -164,6 +229,7 @@ impl Sac {
         for e in self.encoder.iter().chain(&self.target_encoder) {
             e.fit_scaler(&features);
         }
+        self.update_average(0.0);
     }
 
     /// z for windows (None without encoder).
@@ -240,6 +306,7 @@ impl Sac {
                     self.alpha_opt.backward_step(&alpha_loss);
                 }
             }
+            self.update_average(self.cfg.average_tau);
         }
         polyak_update(&mut self.target_params, &self.critic_opt.params, self.cfg.tau);
         self.updates += 1;
@@ -271,9 +338,22 @@ impl Sac {
         OptimState::of(&[("actor_opt", &self.actor_opt), ("critic_opt", &self.critic_opt), ("alpha_opt", &self.alpha_opt)])
     }
 
-    fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
-        [("actor", &self.actor_vs), ("critic", &self.critic_vs), ("target", &self.target_vs), ("alpha", &self.alpha_vs)]
+    /// The stores a checkpoint holds; `average` only where there is one (older files load).
+    fn stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
+        let mut stores = vec![("actor", &self.actor_vs), ("critic", &self.critic_vs), ("target", &self.target_vs), ("alpha", &self.alpha_vs)];
+        if !self.average.is_empty() {
+            stores.push(("average", &self.average_vs));
+        }
+        stores
     }
+}
+
+/// A copy of `t` in `root` under the dotted `name` (as `VarStore::variables` names it).
+fn copy_var(root: nn::Path, name: &str, t: &Tensor) -> Tensor {
+    let mut parts: Vec<&str> = name.split('.').collect();
+    let leaf = parts.pop().expect("a variable name");
+    let path = parts.iter().fold(root, |p, part| p / *part);
+    tch::no_grad(|| path.var_copy(leaf, t))
 }
 
 /// What [`train_online_with`] reports as it goes: dataset collection records the training steps
@@ -345,11 +425,11 @@ pub fn train_online_with(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir, obser
             learn_time += t.elapsed().as_secs_f64();
         }
         if step % spec.eval_every == 0 || step == spec.total_steps {
-            let res = evaluate(&mut eval_env, &mut ContextActor::new(&sac, task, spec.device), spec.eval_episodes, spec.seed + 10_000)?;
+            let res = sac.with_average(|sac| evaluate(&mut eval_env, &mut ContextActor::new(sac, task, spec.device), spec.eval_episodes, spec.seed + 10_000))?;
             super::ensure_finite("critic_loss", last.critic_loss, &format!("env step {step}"))?;
             log_eval(&mut metrics, &mut report, &res, spec.threshold, start, sac.updates as usize)?;
             metrics.log("train", &record! {"env_step" => step, "critic_loss" => last.critic_loss, "q_mean" => last.q_mean, "actor_loss" => last.actor_loss, "alpha" => last.alpha, "entropy" => last.entropy})?;
-            if observer.evaluated(&sac, step, &res)? {
+            if sac.with_average(|sac| observer.evaluated(sac, step, &res))? {
                 break;
             }
         }
@@ -359,6 +439,7 @@ pub fn train_online_with(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir, obser
     report.wall_s = start.elapsed().as_secs_f64();
     report.updates_per_s = sac.updates as f64 / learn_time.max(1e-9);
     sac.save(&run.path.join("checkpoints").join("sac.safetensors"))?;
+    sac.adopt_average();
     Ok((sac, report))
 }
 
@@ -381,6 +462,52 @@ mod tests {
             b.push(&o, &a, &r, &(&o + 0.1), &term, true);
         }
         b
+    }
+
+    /// The deployed policy's average follows avg + τ (θ − avg) after an actor update, for the
+    /// actor and the encoder (the critics' store) alike; `with_average` acts with it and puts the
+    /// live weights back exactly; a checkpoint carries it; `adopt_average` makes it the policy.
+    #[test]
+    fn the_averaged_policy_follows_the_weights_at_its_rate() {
+        tch::manual_seed(3);
+        let enc = EncoderConfig { kind: EncoderKind::Transformer, context_len: 4, z_dim: 4, d_model: 8, heads: 2, standardize_inputs: true, ..Default::default() };
+        let cfg = SacConfig { hidden: vec![16, 16], batch_size: 32, policy_delay: 1, average_tau: 0.25, ..Default::default() };
+        let mut sac = Sac::new(3, 1, 2.0, &cfg, Some(&enc), Device::Cpu).unwrap();
+        let buf = filled_buffer();
+        sac.fit_context_scaler(&buf);
+        // Copies: `variables()` hands out the live tensors themselves.
+        let vars = |vs: &nn::VarStore| vs.variables().into_iter().map(|(n, t)| (n, t.copy())).collect::<std::collections::HashMap<_, _>>();
+        let (actor0, critic0) = (vars(&sac.actor_vs), vars(&sac.critic_vs));
+        sac.update(&buf);
+        let (actor1, critic1, avg) = (vars(&sac.actor_vs), vars(&sac.critic_vs), vars(&sac.average_vs));
+        assert_eq!(avg.len(), actor1.len() + critic1.keys().filter(|n| n.starts_with("encoder.")).count());
+        for (name, live0, live1) in [("actor.mean.weight", &actor0["mean.weight"], &actor1["mean.weight"]), ("encoder.readout", &critic0["encoder.readout"], &critic1["encoder.readout"])] {
+            assert!(!bool::try_from(live0.allclose(live1, 0.0, 0.0, false)).unwrap(), "{name} did not train");
+            let expected = live0 + (live1 - live0) * 0.25;
+            assert!(bool::try_from(avg[name].allclose(&expected, 1e-6, 1e-7, false)).unwrap(), "{name}");
+        }
+        // The fitted scaler is the live one, not averaged.
+        assert!(bool::try_from(avg["encoder.input_std"].allclose(&critic1["encoder.input_std"], 0.0, 0.0, false)).unwrap());
+        assert!(!bool::try_from(critic1["encoder.input_std"].eq(1.0).all()).unwrap());
+
+        let b = buf.sample(16, sac.context_len);
+        let win = b.context.as_ref().map(|c| (&c.window, &c.valid));
+        let live_actions = sac.act(&b.obs, win, true);
+        let averaged = sac.with_average(|s| s.act(&b.obs, win, true));
+        assert!(!bool::try_from(live_actions.allclose(&averaged, 1e-6, 1e-6, false)).unwrap(), "the average acts like the live policy");
+        assert!(bool::try_from(sac.act(&b.obs, win, true).allclose(&live_actions, 0.0, 0.0, false)).unwrap(), "with_average left other weights behind");
+
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("sac.safetensors");
+        sac.save(&p).unwrap();
+        let mut other = Sac::new(3, 1, 2.0, &cfg, Some(&enc), Device::Cpu).unwrap();
+        other.load(&p).unwrap();
+        assert!(bool::try_from(other.act(&b.obs, win, true).allclose(&live_actions, 0.0, 0.0, false)).unwrap());
+        other.adopt_average();
+        assert!(bool::try_from(other.act(&b.obs, win, true).allclose(&averaged, 0.0, 0.0, false)).unwrap());
+        // Off (the default), nothing extra is kept and the checkpoint has no average.
+        let plain = Sac::new(3, 1, 2.0, &SacConfig { average_tau: 0.0, ..cfg.clone() }, Some(&enc), Device::Cpu).unwrap();
+        assert!(plain.average_vs.variables().is_empty());
     }
 
     #[test]
