@@ -18,7 +18,7 @@ use crate::record;
 use crate::rl::buffer::{Batch, ReplayBuffer};
 use crate::rl::{log_eval, OnlineReport, OnlineSpec};
 use crate::run::RunDir;
-use anyhow::Result;
+use anyhow::{bail, Result};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -115,6 +115,9 @@ pub struct Sac {
 impl Sac {
     /// `encoder`: Some for the context-conditioned variant.
     pub fn new(obs_dim: i64, act_dim: i64, action_bound: f64, cfg: &SacConfig, encoder: Option<&EncoderConfig>, device: Device) -> Result<Sac> {
+        if !(0.0..=1.0).contains(&cfg.average_tau) {
+            bail!("key `sac.average_tau`: expected a Polyak rate in [0, 1] (0 = off), got {}", cfg.average_tau);
+        }
         let actor_vs = nn::VarStore::new(device);
         let critic_vs = nn::VarStore::new(device);
         let mut target_vs = nn::VarStore::new(device);
@@ -508,6 +511,8 @@ mod tests {
         // Off (the default), nothing extra is kept and the checkpoint has no average.
         let plain = Sac::new(3, 1, 2.0, &SacConfig { average_tau: 0.0, ..cfg.clone() }, Some(&enc), Device::Cpu).unwrap();
         assert!(plain.average_vs.variables().is_empty());
+        let err = Sac::new(3, 1, 2.0, &SacConfig { average_tau: 1.5, ..cfg.clone() }, None, Device::Cpu).err().expect("a rate above 1 is refused");
+        assert!(err.to_string().contains("sac.average_tau"), "{err}");
     }
 
     #[test]
