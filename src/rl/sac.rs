@@ -46,7 +46,8 @@ pub struct SacConfig {
     pub autotune: bool,
     pub alpha: f64,
     /// Polyak rate of the deployed policy: with τ > 0 an average of the actor's and the context
-    /// encoder's weights follows every actor update (avg ← avg + τ (θ − avg)), and evaluation,
+    /// encoder's weights follows every round of actor updates, i.e. every `policy_delay` updates
+    /// (avg ← avg + τ (θ − avg)), and evaluation,
     /// exports and the finished run's policy use it while training goes on with θ (not in SAC or
     /// the paper: it damps the policy's swings between nearby updates). 0 = the last weights.
     pub average_tau: f64,
@@ -174,11 +175,8 @@ impl Sac {
         if self.average.is_empty() {
             return f(self);
         }
-        let live: Vec<Tensor> = tch::no_grad(|| self.average.iter().map(|(avg, var)| {
-            let kept = var.copy();
-            var.shallow_clone().copy_(avg);
-            kept
-        }).collect());
+        let live: Vec<Tensor> = self.average.iter().map(|(_, var)| var.detach().copy()).collect();
+        self.put_average();
         let out = f(self);
         tch::no_grad(|| {
             for ((_, var), kept) in self.average.iter().zip(&live) {
@@ -191,6 +189,11 @@ impl Sac {
     /// Makes the deployed policy the live one for good (a finished run's policy, an export, the
     /// start of fine-tuning); a no-op without `average_tau`.
     pub fn adopt_average(&mut self) {
+        self.put_average();
+    }
+
+    /// Writes the averaged weights into the live variables.
+    fn put_average(&self) {
         tch::no_grad(|| {
             for (avg, var) in &self.average {
                 var.shallow_clone().copy_(avg);
