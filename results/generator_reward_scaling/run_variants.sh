@@ -18,7 +18,9 @@
 # region, session 33), adaptive (redm.generator.lr = 1e-3 as the start of
 # redm.generator.desired_kl = 0.01's adaptive rate, target_kl as configured; session 34), kl-s34
 # (kl rerun in session 34 on another machine), avg / avg1 (sac.average_tau = 0.005 / 0.001: the
-# deployed policy is a Polyak average of the actor and encoder weights; training is unchanged, session 42).
+# deployed policy is a Polyak average of the actor and encoder weights; training is unchanged, session 42),
+# regret (redm.objective = "regret" with lambda 1: the model earns the best of N random H-step
+# trajectories' return minus the policy's, both as its PPO experience; session 43).
 # Every evaluation is 10 episodes. JOBS lists "variant seed" pairs (default norm and rc5 x 0-4).
 # Two workers share a job queue; every finished job appends its rows to runs_pending.csv and its
 # iteration.csv to iterations/, so a cut-off keeps what finished.
@@ -66,7 +68,8 @@ job() {
     adaptive) extra=(--set redm.generator.lr=1e-3 --set redm.generator.desired_kl=0.01);;
     avg) extra=(--set sac.average_tau=0.005);;
     avg1) extra=(--set sac.average_tau=0.001);;
-    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl, kl-s34, adaptive, avg or avg1, not $v" >&2; return 1;;
+    regret) extra=(--set 'redm.objective="regret"' --set redm.lambda=1.0);;
+    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl, kl-s34, adaptive, avg, avg1 or regret, not $v" >&2; return 1;;
   esac
   local t0=$SECONDS eval_seed=$((eval_base + s))
   "$redm" train --task "$task" --seed "$s" --threads 1 --config "$root/$config" \
