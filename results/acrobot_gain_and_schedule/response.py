@@ -8,7 +8,7 @@ model, eps = 0), with a = -1, 0, +1. Per observation dim (cos θ1, sin θ1, cos 
 Prints one row per source and writes them as JSON (`--out`).
 
 `python results/acrobot_gain_and_schedule/response.py RUN_DIR [RUN_DIR ...] --out F.json`"""
-import argparse, glob, json, os, sys
+import argparse, glob, json, os, sys, tomllib
 import numpy as np, torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts"))
 import redm_envs
@@ -28,7 +28,6 @@ def main():
     p.add_argument("--starts", type=int, default=200)
     p.add_argument("--out")
     args = p.parse_args()
-    import tomllib
     with open(os.path.join(args.runs[0], "config.toml"), "rb") as f:
         redm = tomllib.load(f)["redm"]
     with open(os.path.join(args.runs[0], "export", "models", "models.json")) as f:
