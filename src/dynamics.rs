@@ -76,6 +76,10 @@ pub struct GaussianEnsemble {
     /// of each cos/sin coordinate in one step) and signed partners P, Δs += s ⊙ (cos φ − 1) +
     /// (P s) ⊙ sin φ (`set_kinematic_prior` with [`Link::Angle`]); None: no angle links.
     rotation: Option<Tensor>,
+    /// Per member [E, 1, 1]: 1 where positions integrate the *next* velocity (semi-implicit Euler,
+    /// φ = dt · (θ̇ + Δθ̇) with the network's Δθ̇), 0 where the current one (explicit Euler);
+    /// None: explicit for every member (`set_kinematic_prior`).
+    next_velocity: Option<Tensor>,
     elite_mask: Tensor,
     pub obs_dim: i64,
     pub act_dim: i64,
@@ -145,6 +149,7 @@ impl GaussianEnsemble {
             target_scale,
             prior: None,
             rotation: None,
+            next_velocity: None,
             elite_mask,
             obs_dim,
             act_dim,
@@ -194,6 +199,9 @@ impl GaussianEnsemble {
             rotation: models.iter().any(|m| m.rotation.is_some()).then(|| {
                 let o = first.obs_dim;
                 var("kinematic_rotation", cat(&|m| m.rotation.as_ref().map_or_else(|| Tensor::zeros([m.members, 2, o, o], (Kind::Float, m.vs.device())), |k| k.shallow_clone())))
+            }),
+            next_velocity: models.iter().any(|m| m.next_velocity.is_some()).then(|| {
+                var("kinematic_next_velocity", cat(&|m| m.next_velocity.as_ref().map_or_else(|| Tensor::zeros([m.members, 1, 1], (Kind::Float, m.vs.device())), |k| k.shallow_clone())))
             }),
             elite_mask: var("elite_mask", Tensor::ones([members], (Kind::Float, first.vs.device()))),
             obs_dim: first.obs_dim,
@@ -257,6 +265,7 @@ impl GaussianEnsemble {
                 target_scale: var("target_scale", &full.target_scale),
                 prior: full.prior.as_ref().map(|k| var("kinematic_prior", k)),
                 rotation: full.rotation.as_ref().map(|k| var("kinematic_rotation", k)),
+                next_velocity: full.next_velocity.as_ref().map(|k| var("kinematic_next_velocity", k)),
                 elite_mask: root.var_copy("elite_mask", &Tensor::ones([idx.len() as i64], (Kind::Float, self.vs.device()))),
                 obs_dim: self.obs_dim,
                 act_dim: self.act_dim,
@@ -303,8 +312,11 @@ impl GaussianEnsemble {
     /// and for an angle observed as (cos θ, sin θ) the turn by φ = dt · θ̇,
     /// Δcos = cos θ (cos φ − 1) − sin θ sin φ, Δsin = sin θ (cos φ − 1) + cos θ sin φ. A fresh
     /// candidate thus moves its positions as its velocities say, as any physical system does.
-    /// Not trainable, saved with the model.
-    pub fn set_kinematic_prior(&mut self, links: &[Link]) {
+    /// `next_velocity`: vel is the velocity after the step, vel + the network's Δvel
+    /// (semi-implicit Euler, as MuJoCo and gymnasium's MountainCar integrate; it keeps an
+    /// oscillation's energy bounded where explicit Euler adds to it every step); otherwise the
+    /// current one (explicit Euler). Not trainable, saved with the model.
+    pub fn set_kinematic_prior(&mut self, links: &[Link], next_velocity: bool) {
         let o = self.obs_dim as usize;
         let (mut k, mut rate, mut partner) = (vec![0f32; o * o], vec![0f32; o * o], vec![0f32; o * o]);
         for &link in links {
@@ -332,6 +344,12 @@ impl GaussianEnsemble {
                 let _ = var.copy_(&per_member(&both, &[2, od, od]));
             });
         }
+        if next_velocity {
+            let var = self.next_velocity.get_or_insert_with(|| root.zeros_no_train("kinematic_next_velocity", &[e, 1, 1]));
+            tch::no_grad(|| {
+                let _ = var.fill_(1.0);
+            });
+        }
     }
 
     /// Scale of the Δs outputs.
@@ -355,14 +373,19 @@ impl GaussianEnsemble {
         let mut mean = h.narrow(-1, 0, out);
         // `set_kinematic_prior` always sets the linear part, so a rotation never comes without it.
         if let Some(k) = &self.prior {
+            let o = self.obs_dim;
+            // The state whose velocities the positions integrate: K and R read velocity columns only.
+            let vel_from = match &self.next_velocity {
+                Some(c) => obs + mean.narrow(-1, 0, o) * self.delta_scale() * c,
+                None => obs.shallow_clone(),
+            };
             // [B, o] or [E, B, o] @ [E, o, o]ᵀ -> [E, B, o], in state units.
-            let mut fixed = obs.matmul(&k.transpose(1, 2));
+            let mut fixed = vel_from.matmul(&k.transpose(1, 2));
             if let Some(r) = &self.rotation {
-                let phi = obs.matmul(&r.select(1, 0).transpose(1, 2));
+                let phi = vel_from.matmul(&r.select(1, 0).transpose(1, 2));
                 fixed = fixed + obs * (phi.cos() - 1.0) + obs.matmul(&r.select(1, 1).transpose(1, 2)) * phi.sin();
             }
             let fixed = fixed / self.delta_scale();
-            let o = self.obs_dim;
             mean = if self.predict_reward { Tensor::cat(&[&(mean.narrow(-1, 0, o) + fixed), &mean.narrow(-1, o, 1)], -1) } else { mean + fixed };
         }
         let logvar = h.narrow(-1, out, out);
@@ -606,7 +629,7 @@ mod tests {
         let (s, a) = (Tensor::randn([6, 3], (Kind::Float, Device::Cpu)), Tensor::randn([6, 1], (Kind::Float, Device::Cpu)));
         let (plain, plain_lv) = m.forward(&s, &a);
         let (d, d2) = (0.04, 0.5);
-        m.set_kinematic_prior(&[Link::Linear { pos: 0, vel: 2, dt: d }, Link::Linear { pos: 1, vel: 2, dt: d2 }]);
+        m.set_kinematic_prior(&[Link::Linear { pos: 0, vel: 2, dt: d }, Link::Linear { pos: 1, vel: 2, dt: d2 }], false);
         let (with, with_lv) = m.forward(&s, &a);
         // Output units: Δs / scale, so the fixed part is dt · v / scale per position.
         let v = s.select(-1, 2);
@@ -633,7 +656,7 @@ mod tests {
         let p = dir.path().join("k.safetensors");
         m.save(&p).unwrap();
         let mut back = GaussianEnsemble::new(3, 1, &cfg, Device::Cpu).unwrap();
-        back.set_kinematic_prior(&[]);
+        back.set_kinematic_prior(&[], false);
         back.load(&p).unwrap();
         assert!(bool::try_from(back.forward(&s, &a).0.allclose(&with, 0.0, 0.0, false)).unwrap());
     }
@@ -654,7 +677,7 @@ mod tests {
         let a = Tensor::randn([n, 1], (Kind::Float, Device::Cpu));
         let (plain, plain_lv) = m.forward(&s, &a);
         let dt = 0.2;
-        m.set_kinematic_prior(&[Link::Angle { cos: 0, sin: 1, vel: 2, dt }, Link::Linear { pos: 3, vel: 4, dt: 0.05 }]);
+        m.set_kinematic_prior(&[Link::Angle { cos: 0, sin: 1, vel: 2, dt }, Link::Linear { pos: 3, vel: 4, dt: 0.05 }], false);
         let (with, with_lv) = m.forward(&s, &a);
         assert!(bool::try_from(with_lv.allclose(&plain_lv, 0.0, 0.0, false)).unwrap());
         // In state units: the fixed part is the turned pair minus the pair, and dt · ẋ for x.
@@ -676,9 +699,54 @@ mod tests {
         let p = dir.path().join("r.safetensors");
         m.save(&p).unwrap();
         let mut back = GaussianEnsemble::new(5, 1, &cfg, Device::Cpu).unwrap();
-        back.set_kinematic_prior(&[Link::Angle { cos: 0, sin: 1, vel: 2, dt: 1.0 }]);
+        back.set_kinematic_prior(&[Link::Angle { cos: 0, sin: 1, vel: 2, dt: 1.0 }], false);
         back.load(&p).unwrap();
         assert!(bool::try_from(back.forward(&s, &a).0.allclose(&with, 0.0, 0.0, false)).unwrap());
+    }
+
+    /// Semi-implicit Euler: positions integrate the velocity after the step, v + the network's
+    /// Δv (a linear link: Δx = dt · (v + Δv) on top of the network's Δx; an angle link: the pair
+    /// turned by dt · (θ̇ + Δθ̇)), velocities as without the prior; each member keeps its mode when
+    /// stacked with an explicit one, and save/load keeps it.
+    #[test]
+    fn semi_implicit_prior_integrates_the_next_velocity() {
+        let cfg = small_cfg();
+        // obs [cos θ, sin θ, θ̇, x, ẋ].
+        let mut m = GaussianEnsemble::new(5, 1, &cfg, Device::Cpu).unwrap();
+        m.set_target_scale(&Tensor::from_slice(&[0.5f32, 2.0, 4.0, 1.0, 3.0, 1.0]));
+        m.scale_mean_output(30.0);
+        let n = 8;
+        let theta = Tensor::rand([n], (Kind::Float, Device::Cpu)) * 6.0 - 3.0;
+        let (w, x, xd) = (Tensor::randn([n], (Kind::Float, Device::Cpu)), Tensor::randn([n], (Kind::Float, Device::Cpu)), Tensor::randn([n], (Kind::Float, Device::Cpu)));
+        let s = Tensor::stack(&[theta.cos(), theta.sin(), w.shallow_clone(), x, xd.shallow_clone()], -1);
+        let a = Tensor::randn([n, 1], (Kind::Float, Device::Cpu));
+        let net = m.forward(&s, &a).0.narrow(-1, 0, 5) * m.delta_scale();
+        let links = [Link::Angle { cos: 0, sin: 1, vel: 2, dt: 0.2 }, Link::Linear { pos: 3, vel: 4, dt: 0.05 }];
+        let mut explicit = GaussianEnsemble::stack(&[&m]).unwrap();
+        explicit.set_kinematic_prior(&links, false);
+        m.set_kinematic_prior(&links, true);
+        let with = m.forward(&s, &a).0.narrow(-1, 0, 5) * m.delta_scale();
+        let (dw, dxd) = (net.select(-1, 2).select(0, 0), net.select(-1, 4).select(0, 0));
+        assert!(f64::try_from(dw.abs().mean(Kind::Float)).unwrap() > 0.05, "the network must move the velocity");
+        let turned = &theta + (&w + &dw) * 0.2;
+        let net0 = net.select(0, 0);
+        let want = Tensor::stack(&[net0.select(-1, 0) + turned.cos() - theta.cos(), net0.select(-1, 1) + turned.sin() - theta.sin(), net0.select(-1, 2), net0.select(-1, 3) + (&xd + &dxd) * 0.05, net0.select(-1, 4)], -1);
+        assert!(bool::try_from(with.select(0, 0).allclose(&want, 1e-4, 1e-4, false)).unwrap(), "{with} vs {want}");
+        // Explicit differs exactly by the network's Δv in the position step.
+        let ex = explicit.forward(&s, &a).0.narrow(-1, 0, 5) * explicit.delta_scale();
+        let gap = (&with - &ex).select(0, 0).select(-1, 3);
+        assert!(bool::try_from(gap.allclose(&(&dxd * 0.05), 1e-4, 1e-4, false)).unwrap());
+        // Stacked: each member keeps its own integrator; saved and loaded, the mode comes back.
+        let st = GaussianEnsemble::stack(&[&explicit, &m]).unwrap();
+        let both = st.forward(&s, &a).0;
+        assert!(bool::try_from(both.narrow(0, 3, 3).allclose(&m.forward(&s, &a).0, 1e-5, 1e-5, false)).unwrap());
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("semi.safetensors");
+        m.save(&p).unwrap();
+        let mut back = GaussianEnsemble::new(5, 1, &cfg, Device::Cpu).unwrap();
+        back.set_kinematic_prior(&links, true);
+        back.load(&p).unwrap();
+        assert!(bool::try_from(back.forward(&s, &a).0.allclose(&m.forward(&s, &a).0, 0.0, 0.0, false)).unwrap());
     }
 
     /// The mirrored copy predicts at (s, a) what the original predicts at (s, −a), also with a
@@ -688,7 +756,7 @@ mod tests {
         let cfg = small_cfg();
         let mut m = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
         m.set_scaler(&Tensor::from_slice(&[0.1f32, -0.2, 0.3, 0.5, -0.7]), &Tensor::from_slice(&[1.0f32, 2.0, 0.5, 1.5, 3.0]));
-        m.set_kinematic_prior(&[Link::Linear { pos: 0, vel: 2, dt: 0.05 }]);
+        m.set_kinematic_prior(&[Link::Linear { pos: 0, vel: 2, dt: 0.05 }], false);
         let (s, a) = (Tensor::randn([7, 3], (Kind::Float, Device::Cpu)), Tensor::randn([7, 2], (Kind::Float, Device::Cpu)));
         let before = m.forward(&s, &a);
         let twin = m.mirrored_actions().unwrap();

@@ -162,6 +162,12 @@ pub struct RedmConfig {
     /// drawn log-uniformly from [lo, hi] per candidate (one value: fixed). Where the step length
     /// is the parameter the paper varies (Acrobot's dt), a range keeps the prior from knowing it.
     pub kinematic_dt_scale: Vec<f64>,
+    /// With `kinematic_prior`: positions integrate the velocity *after* the step (the network's
+    /// Δvel included; semi-implicit Euler, the integrator of MuJoCo and of gymnasium's
+    /// MountainCar) instead of the current one (explicit Euler). Explicit Euler adds energy to
+    /// every oscillation, so any restoring force a candidate has swings it up by itself; off keeps
+    /// the runs made before it.
+    pub kinematic_semi_implicit: bool,
     /// Beyond the paper: the policy rehearses in every candidate and in its action-mirrored twin
     /// T(s, −a) ([`GaussianEnsemble::mirrored_actions`]). Task knowledge does not fix the sign of
     /// the actuation; a set whose candidates mostly push the wrong way teaches a blind first push
@@ -226,6 +232,7 @@ impl Default for RedmConfig {
             model_gain: vec![1.0],
             kinematic_prior: false,
             kinematic_dt_scale: vec![1.0],
+            kinematic_semi_implicit: false,
             mirror_actions: false,
             model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
@@ -312,7 +319,7 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
     m.set_max_std(cfg.model_max_std);
     if cfg.kinematic_prior {
         let k = draw(&cfg.kinematic_dt_scale);
-        m.set_kinematic_prior(&task.kinematics().iter().map(|l| l.scaled(k)).collect::<Vec<_>>());
+        m.set_kinematic_prior(&task.kinematics().iter().map(|l| l.scaled(k)).collect::<Vec<_>>(), cfg.kinematic_semi_implicit);
     }
     Ok(m)
 }
