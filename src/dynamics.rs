@@ -344,10 +344,10 @@ impl GaussianEnsemble {
                 let _ = var.copy_(&per_member(&both, &[2, od, od]));
             });
         }
-        if next_velocity {
+        if next_velocity || self.next_velocity.is_some() {
             let var = self.next_velocity.get_or_insert_with(|| root.zeros_no_train("kinematic_next_velocity", &[e, 1, 1]));
             tch::no_grad(|| {
-                let _ = var.fill_(1.0);
+                let _ = var.fill_(if next_velocity { 1.0 } else { 0.0 });
             });
         }
     }
@@ -747,6 +747,9 @@ mod tests {
         back.set_kinematic_prior(&links, true);
         back.load(&p).unwrap();
         assert!(bool::try_from(back.forward(&s, &a).0.allclose(&m.forward(&s, &a).0, 0.0, 0.0, false)).unwrap());
+        // Set again without it, the member integrates explicitly.
+        m.set_kinematic_prior(&links, false);
+        assert!(bool::try_from(m.forward(&s, &a).0.allclose(&explicit.forward(&s, &a).0, 1e-6, 1e-6, false)).unwrap());
     }
 
     /// The mirrored copy predicts at (s, a) what the original predicts at (s, −a), also with a
