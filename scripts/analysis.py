@@ -198,6 +198,19 @@ def set_real_state(env, task, obs):
         sys.exit(f"analysis.py eligibility: setting the state of {task} from its observation is not supported")
 
 
+def real_batch_step(env, task):
+    """One real step from each of a batch of observed states: (s [n, o], a [n, act]) -> (s', r,
+    terminated), the env put in each state by `set_real_state`."""
+    def step(s, a):
+        nxt, rew, dn = np.zeros_like(s), np.zeros(len(s)), np.zeros(len(s), dtype=bool)
+        for i in range(len(s)):
+            set_real_state(env, task, s[i])
+            obs, r, terminated, _, _ = redm_envs.step(env, a[i])
+            nxt[i], rew[i], dn[i] = obs, r, terminated
+        return nxt, rew, dn
+    return step
+
+
 def rehearsal_starts(task, redm_cfg, bounds, n, rng):
     """Starts like redm's `rehearsal::initial_states`: N(0, diag(init_scale^2)) over the state,
     angles observed as cos/sin drawn as angles, clipped to the state bounds, not terminal."""
@@ -266,13 +279,10 @@ def cmd_eligibility(args):
     env = make_env(spec, args.param)
     env.reset(seed=args.seed)
 
+    real_one = real_batch_step(env, task)
+
     def real_step(s, a, t):
-        nxt, rew, dn = np.zeros_like(s), np.zeros(len(s)), np.zeros(len(s), dtype=bool)
-        for i in range(len(s)):
-            set_real_state(env, task, s[i])
-            obs, r, terminated, _, _ = redm_envs.step(env, a[i])
-            nxt[i], rew[i], dn[i] = obs, r, terminated
-        return nxt, rew, dn
+        return real_one(s, a)
 
     def model_step(model):
         def step(s, a, t):

@@ -12,7 +12,7 @@ import argparse, glob, json, os, sys, tomllib
 import numpy as np, torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts"))
 import redm_envs
-from analysis import rehearsal_starts, set_real_state
+from analysis import real_batch_step, rehearsal_starts
 
 DIMS = ["cos1", "sin1", "cos2", "sin2", "w1", "w2"]
 
@@ -37,13 +37,10 @@ def main():
     for dt in (0.15, 0.2, 0.25, 0.3, 0.4):
         env = redm_envs.make("redm/AcrobotContinuous-v1", dt=dt)
         env.reset(seed=0)
+        step = real_batch_step(env, "acrobot")
 
         def real(s, a):
-            out = np.zeros_like(s)
-            for i in range(len(s)):
-                set_real_state(env, "acrobot", s[i])
-                out[i] = redm_envs.step(env, a[i])[0]
-            return out
+            return step(s, a)[0]
         rows.append({"source": f"real dt {dt}", **summary(real, starts)})
     for run in args.runs:
         with open(os.path.join(run, "config.toml"), "rb") as f:

@@ -4,7 +4,7 @@ b = (-1, 2.7) (the real Acrobot's torque response ratio, session 47). Integrated
 prior does, angles advance by dt times the current velocity (explicit Euler) or the next one
 (semi-implicit Euler); from the hanging rest, how often does each policy reach the goal in 100 steps?
 
-`python results/acrobot_semi_implicit/euler.py` (numpy only; prints one row per dt, G, integrator)"""
+`python results/kinematic_semi_implicit/euler.py` (numpy only; prints one row per dt, G, integrator)"""
 import numpy as np
 
 rng = np.random.default_rng(0)

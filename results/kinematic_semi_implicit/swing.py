@@ -11,12 +11,12 @@ policy; `--out` writes the rows as JSON.
 the candidate's own kinematic step (read from its checkpoint), and turns the angle pairs by dt
 times that Δθ̇ as well (semi-implicit; meant for runs with `redm.kinematic_semi_implicit`).
 
-`python results/acrobot_semi_implicit/swing.py [--real] [--steps 100] [--gravity G] [RUN_DIR ...] --out F.json`"""
+`python results/kinematic_semi_implicit/swing.py [--real] [--steps 100] [--gravity G] [RUN_DIR ...] --out F.json`"""
 import argparse, glob, json, os, struct, sys
 import numpy as np, torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts"))
 import redm_envs
-from analysis import set_real_state
+from analysis import real_batch_step
 
 sign = lambda x: np.sign(x) + (x == 0)
 POLICIES = {
@@ -78,13 +78,10 @@ def main():
     for dt in (0.15, 0.2, 0.3, 0.4) if args.real else ():
         env = redm_envs.make("redm/AcrobotContinuous-v1", dt=dt)
         env.reset(seed=0)
+        step = real_batch_step(env, "acrobot")
 
         def real(s, a):
-            out = np.zeros_like(s)
-            for i in range(len(s)):
-                set_real_state(env, "acrobot", s[i])
-                out[i] = redm_envs.step(env, a[i])[0]
-            return out
+            return step(s, a)[0]
         report(f"real dt {dt}", real)
     for run in args.runs:
         meta = json.load(open(os.path.join(run, "export", "models", "models.json")))
