@@ -198,17 +198,15 @@ def set_real_state(env, task, obs):
         sys.exit(f"analysis.py eligibility: setting the state of {task} from its observation is not supported")
 
 
-def real_batch_step(env, task):
-    """One real step from each of a batch of observed states: (s [n, o], a [n, act]) -> (s', r,
-    terminated), the env put in each state by `set_real_state`."""
-    def step(s, a):
-        nxt, rew, dn = np.zeros_like(s), np.zeros(len(s)), np.zeros(len(s), dtype=bool)
-        for i in range(len(s)):
-            set_real_state(env, task, s[i])
-            obs, r, terminated, _, _ = redm_envs.step(env, a[i])
-            nxt[i], rew[i], dn[i] = obs, r, terminated
-        return nxt, rew, dn
-    return step
+def real_batch_step(env, task, s, a):
+    """One real step from each of a batch of observed states `s` [n, o] with actions `a` [n, act]:
+    (s', r, terminated), the env put in each state by `set_real_state`."""
+    nxt, rew, dn = np.zeros_like(s), np.zeros(len(s)), np.zeros(len(s), dtype=bool)
+    for i in range(len(s)):
+        set_real_state(env, task, s[i])
+        obs, r, terminated, _, _ = redm_envs.step(env, a[i])
+        nxt[i], rew[i], dn[i] = obs, r, terminated
+    return nxt, rew, dn
 
 
 def rehearsal_starts(task, redm_cfg, bounds, n, rng):
@@ -224,20 +222,21 @@ def rehearsal_starts(task, redm_cfg, bounds, n, rng):
         s = np.clip(np.clip(z, low, high) * scale, low, high)
         for c, si in angles:
             s[c], s[si] = np.cos(z[c] * scale[c]), np.sin(z[c] * scale[c])
-        if not start_is_terminal(task, s):
+        if not is_terminal(task, s):
             out.append(s.astype(np.float32))
     return np.stack(out)
 
 
-def start_is_terminal(task, s):
-    """The task's terminal function (`Task::terminal`) on one state."""
+def is_terminal(task, s):
+    """The task's terminal function (`Task::terminal`) on one state [o] or a batch [..., o]."""
+    c = lambda i: s[..., i]
     if task == "acrobot":
-        return -s[0] - (s[0] * s[2] - s[1] * s[3]) > 1.0
+        return -c(0) - (c(0) * c(2) - c(1) * c(3)) > 1.0
     if task == "mountain-car":
-        return s[0] >= 0.45 and s[1] >= 0.0
+        return (c(0) >= 0.45) & (c(1) >= 0.0)
     if task == "inverted-pendulum":
-        return abs(s[1]) > 0.2
-    return False
+        return np.abs(c(1)) > 0.2
+    return np.zeros(np.shape(s)[:-1], dtype=bool)
 
 
 def cmd_eligibility(args):
@@ -279,10 +278,8 @@ def cmd_eligibility(args):
     env = make_env(spec, args.param)
     env.reset(seed=args.seed)
 
-    real_one = real_batch_step(env, task)
-
     def real_step(s, a, t):
-        return real_one(s, a)
+        return real_batch_step(env, task, s, a)
 
     def model_step(model):
         def step(s, a, t):

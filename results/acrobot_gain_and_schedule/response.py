@@ -37,10 +37,9 @@ def main():
     for dt in (0.15, 0.2, 0.25, 0.3, 0.4):
         env = redm_envs.make("redm/AcrobotContinuous-v1", dt=dt)
         env.reset(seed=0)
-        step = real_batch_step(env, "acrobot")
 
         def real(s, a):
-            return step(s, a)[0]
+            return real_batch_step(env, "acrobot", s, a)[0]
         rows.append({"source": f"real dt {dt}", **summary(real, starts)})
     for run in args.runs:
         with open(os.path.join(run, "config.toml"), "rb") as f:

@@ -12,11 +12,12 @@ the candidate's own kinematic step (read from its checkpoint), and turns the ang
 times that Δθ̇ as well (semi-implicit; meant for runs with `redm.kinematic_semi_implicit`).
 
 `python results/kinematic_semi_implicit/swing.py [--real] [--steps 100] [--gravity G] [RUN_DIR ...] --out F.json`"""
-import argparse, glob, json, os, struct, sys
+import argparse, glob, json, os, sys
 import numpy as np, torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts"))
 import redm_envs
-from analysis import real_batch_step
+from analysis import is_terminal, real_batch_step
+from redm_policy import load_safetensors
 
 sign = lambda x: np.sign(x) + (x == 0)
 POLICIES = {
@@ -29,20 +30,8 @@ POLICIES = {
 }
 
 
-def safetensors(path):
-    """The tensors of a .safetensors file as float32 arrays (redm saves float32 only)."""
-    with open(path, "rb") as f:
-        n = struct.unpack("<Q", f.read(8))[0]
-        header, data = json.loads(f.read(n)), f.read()
-    return {k: np.frombuffer(data[v["data_offsets"][0]:v["data_offsets"][1]], dtype=np.float32).reshape(v["shape"]) for k, v in header.items() if k != "__metadata__"}
-
-
 def turn(c, s, phi):
     return c * np.cos(phi) - s * np.sin(phi), s * np.cos(phi) + c * np.sin(phi)
-
-
-def goal(s):
-    return (-s[:, 0] - (s[:, 0] * s[:, 2] - s[:, 1] * s[:, 3])) > 1.0
 
 
 def rollout(step, policy, starts, steps):
@@ -50,7 +39,7 @@ def rollout(step, policy, starts, steps):
     s, alive, first = starts.copy(), np.ones(len(starts), bool), np.full(len(starts), steps)
     for t in range(steps):
         s = step(s, policy(s, r).astype(np.float32))
-        hit = goal(s) & alive
+        hit = is_terminal("acrobot", s) & alive
         first[hit], alive = t + 1, alive & ~hit
         if not alive.any():
             break
@@ -78,10 +67,9 @@ def main():
     for dt in (0.15, 0.2, 0.3, 0.4) if args.real else ():
         env = redm_envs.make("redm/AcrobotContinuous-v1", dt=dt)
         env.reset(seed=0)
-        step = real_batch_step(env, "acrobot")
 
         def real(s, a):
-            return step(s, a)[0]
+            return real_batch_step(env, "acrobot", s, a)[0]
         report(f"real dt {dt}", real)
     for run in args.runs:
         meta = json.load(open(os.path.join(run, "export", "models", "models.json")))
@@ -90,7 +78,7 @@ def main():
             m = torch.jit.load(path)
             name = os.path.basename(path)[:-3]
             # kinematic_rotation [1, 2, o, o]: rates dt at (cos θ1 row, θ̇1 column).
-            dt = float(safetensors(os.path.join(run, "checkpoints", "models", name + ".safetensors"))["kinematic_rotation"][0, 0, 0, 4]) if args.gravity else 0.0
+            dt = float(load_safetensors(os.path.join(run, "checkpoints", "models", name + ".safetensors"))["kinematic_rotation"][0, 0, 0, 4]) if args.gravity else 0.0
 
             def model(s, a):
                 with torch.no_grad():
