@@ -8,7 +8,7 @@
 use crate::nn::EnsembleLinear;
 use crate::optim::{Adam, AdamConfig};
 use crate::rl::ppo::GaussianPolicy;
-use crate::tasks::Link;
+use crate::tasks::{GradientTerm, Link};
 use anyhow::{bail, Context, Result};
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -80,6 +80,12 @@ pub struct GaussianEnsemble {
     /// φ = dt · (θ̇ + Δθ̇) with the network's Δθ̇), 0 where the current one (explicit Euler);
     /// None: explicit for every member (`set_kinematic_prior`).
     next_velocity: Option<Tensor>,
+    /// Fixed restoring field, one [o, o + o²] per member: Δs += W [s, vec(s sᵀ)] in state units,
+    /// −G·dt·∂h/∂q on the velocity coordinates (`set_restoring_field`); None: no field.
+    restoring: Option<Tensor>,
+    /// The network moves the state only through the action: its mean output at a = 0 is taken
+    /// off (`set_drift_free`), so the free motion is the fixed parts' alone.
+    drift_free: bool,
     elite_mask: Tensor,
     pub obs_dim: i64,
     pub act_dim: i64,
@@ -150,6 +156,8 @@ impl GaussianEnsemble {
             prior: None,
             rotation: None,
             next_velocity: None,
+            restoring: None,
+            drift_free: false,
             elite_mask,
             obs_dim,
             act_dim,
@@ -166,6 +174,9 @@ impl GaussianEnsemble {
         let Some(first) = models.first() else { bail!("cannot stack zero dynamics models") };
         if models.iter().any(|m| m.obs_dim != first.obs_dim || m.act_dim != first.act_dim || m.predict_reward != first.predict_reward || m.layers.len() != first.layers.len()) {
             bail!("cannot stack dynamics models of different shapes");
+        }
+        if models.iter().any(|m| m.drift_free != first.drift_free) {
+            bail!("cannot stack drift-free dynamics models with others");
         }
         let vs = nn::VarStore::new(first.vs.device());
         let root = vs.root();
@@ -203,6 +214,11 @@ impl GaussianEnsemble {
             next_velocity: models.iter().any(|m| m.next_velocity.is_some()).then(|| {
                 var("kinematic_next_velocity", cat(&|m| m.next_velocity.as_ref().map_or_else(|| Tensor::zeros([m.members, 1, 1], (Kind::Float, m.vs.device())), |k| k.shallow_clone())))
             }),
+            restoring: models.iter().any(|m| m.restoring.is_some()).then(|| {
+                let o = first.obs_dim;
+                var("restoring_field", cat(&|m| m.restoring.as_ref().map_or_else(|| Tensor::zeros([m.members, o, o + o * o], (Kind::Float, m.vs.device())), |k| k.shallow_clone())))
+            }),
+            drift_free: first.drift_free,
             elite_mask: var("elite_mask", Tensor::ones([members], (Kind::Float, first.vs.device()))),
             obs_dim: first.obs_dim,
             act_dim: first.act_dim,
@@ -266,6 +282,8 @@ impl GaussianEnsemble {
                 prior: full.prior.as_ref().map(|k| var("kinematic_prior", k)),
                 rotation: full.rotation.as_ref().map(|k| var("kinematic_rotation", k)),
                 next_velocity: full.next_velocity.as_ref().map(|k| var("kinematic_next_velocity", k)),
+                restoring: full.restoring.as_ref().map(|k| var("restoring_field", k)),
+                drift_free: self.drift_free,
                 elite_mask: root.var_copy("elite_mask", &Tensor::ones([idx.len() as i64], (Kind::Float, self.vs.device()))),
                 obs_dim: self.obs_dim,
                 act_dim: self.act_dim,
@@ -352,6 +370,36 @@ impl GaussianEnsemble {
         }
     }
 
+    /// Adds a restoring field to every member's mean Δs, as gravity pulls a pendulum's tip down:
+    /// Δvel = −(κ / dt) · ∂h/∂q(s) for each velocity coordinate of `gradient`
+    /// ([`crate::tasks::Task::height_gradient`]), dt that velocity's step in `links` (the kinematic
+    /// prior's), κ = G·dt² the stiffness per step. It is added before the kinematic prior, so with
+    /// `next_velocity` the positions integrate it as well. Not trainable, saved with the model.
+    pub fn set_restoring_field(&mut self, gradient: &[GradientTerm], links: &[Link], stiffness: f64) -> Result<()> {
+        let o = self.obs_dim as usize;
+        let width = o + o * o;
+        let mut w = vec![0f32; o * width];
+        for t in gradient {
+            let Some((_, dt)) = links.iter().map(|l| l.velocity()).find(|&(v, _)| v == t.vel) else {
+                bail!("the restoring field acts on velocity {} but no kinematic link integrates it", t.vel);
+            };
+            let col = t.b.map_or(t.a, |b| o + t.a * o + b);
+            w[t.vel * width + col] -= (stiffness / dt * t.coef) as f32;
+        }
+        let (e, od, wd) = (self.members, self.obs_dim, width as i64);
+        let root = self.vs.root();
+        let var = self.restoring.get_or_insert_with(|| root.zeros_no_train("restoring_field", &[e, od, wd]));
+        tch::no_grad(|| {
+            let _ = var.copy_(&Tensor::from_slice(&w).view([od, wd]).unsqueeze(0).expand([e, od, wd], false));
+        });
+        Ok(())
+    }
+
+    /// See the `drift_free` field: with it, T(s, 0) moves the state by the fixed parts only.
+    pub fn set_drift_free(&mut self, on: bool) {
+        self.drift_free = on;
+    }
+
     /// Scale of the Δs outputs.
     pub fn delta_scale(&self) -> Tensor {
         self.target_scale.narrow(-1, 0, self.obs_dim)
@@ -360,17 +408,18 @@ impl GaussianEnsemble {
     /// Mean and log-variance of [Δs, r] in units of `target_scale`: `obs` [B, o] or [E, B, o],
     /// `act` likewise; out [E, B, out].
     pub fn forward(&self, obs: &Tensor, act: &Tensor) -> (Tensor, Tensor) {
-        let x = (Tensor::cat(&[obs, act], -1) - &self.scaler_mu) / &self.scaler_std;
-        let mut h = x;
-        let n = self.layers.len();
-        for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward(&h);
-            if i + 1 < n {
-                h = h.silu();
-            }
-        }
+        let h = self.network(obs, act);
         let out = h.size()[h.dim() - 1] / 2;
         let mut mean = h.narrow(-1, 0, out);
+        if self.drift_free {
+            mean = mean - self.network(obs, &act.zeros_like()).narrow(-1, 0, out);
+        }
+        if let Some(f) = &self.restoring {
+            let o = self.obs_dim;
+            let features = Tensor::cat(&[obs.shallow_clone(), (obs.unsqueeze(-1) * obs.unsqueeze(-2)).flatten(-2, -1)], -1);
+            let pull = features.matmul(&f.transpose(1, 2)) / self.delta_scale();
+            mean = if self.predict_reward { Tensor::cat(&[&(mean.narrow(-1, 0, o) + pull), &mean.narrow(-1, o, 1)], -1) } else { mean + pull };
+        }
         // `set_kinematic_prior` always sets the linear part, so a rotation never comes without it.
         if let Some(k) = &self.prior {
             let o = self.obs_dim;
@@ -393,6 +442,19 @@ impl GaussianEnsemble {
         let logvar = &self.max_logvar - (&self.max_logvar - logvar).softplus();
         let logvar = &self.min_logvar + (logvar - &self.min_logvar).softplus();
         (mean, logvar)
+    }
+
+    /// The MLP on standardised [s, a]: [mean | logvar] before the fixed parts and the clamp.
+    fn network(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        let mut h = (Tensor::cat(&[obs, act], -1) - &self.scaler_mu) / &self.scaler_std;
+        let n = self.layers.len();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h);
+            if i + 1 < n {
+                h = h.silu();
+            }
+        }
+        h
     }
 
     /// Samples s' (and r when predicted) from every member: returns ([E, B, o], Option<[E, B]>).
@@ -750,6 +812,65 @@ mod tests {
         // Set again without it, the member integrates explicitly.
         m.set_kinematic_prior(&links, false);
         assert!(bool::try_from(m.forward(&s, &a).0.allclose(&explicit.forward(&s, &a).0, 1e-6, 1e-6, false)).unwrap());
+    }
+
+    /// The restoring field adds −(κ/dt)·∂h/∂q of Acrobot's tip height to the velocity Δs (dt from
+    /// the links), and with the semi-implicit prior the angles turn by it too; a drift-free
+    /// network moves nothing at a = 0 and is the plain network's response to a beyond that;
+    /// stacking keeps each member's field and save/load brings it back.
+    #[test]
+    fn restoring_field_and_drift_free_network() {
+        use crate::tasks::Task;
+        let cfg = DynamicsConfig { predict_reward: false, ..small_cfg() };
+        let mut m = GaussianEnsemble::new(6, 1, &cfg, Device::Cpu).unwrap();
+        m.set_target_scale(&Tensor::from_slice(&[0.2f32, 0.2, 0.2, 0.2, 1.3, 2.8]));
+        m.scale_mean_output(30.0);
+        let n = 16;
+        let q = Tensor::rand([n, 2], (Kind::Float, Device::Cpu)) * 6.0 - 3.0;
+        let w = Tensor::randn([n, 2], (Kind::Float, Device::Cpu));
+        let (q1, q2) = (q.select(1, 0), q.select(1, 1));
+        let s = Tensor::stack(&[q1.cos(), q1.sin(), q2.cos(), q2.sin(), w.select(1, 0), w.select(1, 1)], -1);
+        let a = Tensor::randn([n, 1], (Kind::Float, Device::Cpu));
+        let delta = |model: &GaussianEnsemble, a: &Tensor| model.forward(&s, a).0 * model.delta_scale();
+        let plain = GaussianEnsemble::stack(&[&m]).unwrap();
+        let links: Vec<Link> = Task::Acrobot.kinematics().iter().map(|l| l.scaled(1.5)).collect();
+        let (k, dt) = (0.6, 0.3);
+        m.set_restoring_field(&Task::Acrobot.height_gradient().unwrap(), &links, k).unwrap();
+        let s12 = (&q1 + &q2).sin();
+        let zero = s12.zeros_like();
+        let want = Tensor::stack(&[&zero, &zero, &zero, &zero, &((q1.sin() + &s12) * (-k / dt)), &(&s12 * (-k / dt))], -1);
+        let pull = delta(&m, &a) - delta(&plain, &a);
+        assert!(bool::try_from(pull.allclose(&want.unsqueeze(0).expand_as(&pull), 1e-4, 1e-4, false)).unwrap(), "{pull} vs {want}");
+        // Semi-implicit: the field's Δθ̇ also turns the angles.
+        let mut semi = GaussianEnsemble::stack(&[&m]).unwrap();
+        let mut semi_plain = GaussianEnsemble::stack(&[&plain]).unwrap();
+        semi.set_kinematic_prior(&links, true);
+        semi_plain.set_kinematic_prior(&links, true);
+        let pull = delta(&semi, &a) - delta(&semi_plain, &a);
+        assert!(bool::try_from(pull.narrow(-1, 4, 2).allclose(&want.narrow(-1, 4, 2).unsqueeze(0).expand([3, n, 2], false), 1e-4, 1e-4, false)).unwrap());
+        assert!(f64::try_from(pull.narrow(-1, 0, 4).abs().max()).unwrap() > 1e-3, "the angles must integrate the field");
+        // Stacked with a model without it, each member keeps its own; saved and loaded, it comes back.
+        let st = GaussianEnsemble::stack(&[&plain, &m]).unwrap();
+        assert!(bool::try_from(st.forward(&s, &a).0.narrow(0, 3, 3).allclose(&m.forward(&s, &a).0, 1e-5, 1e-5, false)).unwrap());
+        assert!(bool::try_from(st.forward(&s, &a).0.narrow(0, 0, 3).allclose(&plain.forward(&s, &a).0, 1e-5, 1e-5, false)).unwrap());
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("field.safetensors");
+        m.save(&p).unwrap();
+        let mut back = GaussianEnsemble::new(6, 1, &cfg, Device::Cpu).unwrap();
+        back.set_restoring_field(&Task::Acrobot.height_gradient().unwrap(), &links, 1.0).unwrap();
+        back.load(&p).unwrap();
+        assert!(bool::try_from(back.forward(&s, &a).0.allclose(&m.forward(&s, &a).0, 0.0, 0.0, false)).unwrap());
+        // Drift-free: nothing moves at a = 0, and the response to a is the plain network's.
+        let mut free = GaussianEnsemble::stack(&[&plain]).unwrap();
+        free.set_drift_free(true);
+        let a0 = a.zeros_like();
+        assert!(f64::try_from(delta(&plain, &a0).abs().max()).unwrap() > 1e-2, "the plain network must drift");
+        assert!(f64::try_from(delta(&free, &a0).abs().max()).unwrap() < 1e-6);
+        assert!(bool::try_from(delta(&free, &a).allclose(&(delta(&plain, &a) - delta(&plain, &a0)), 1e-5, 1e-5, false)).unwrap());
+        assert!(GaussianEnsemble::stack(&[&free, &plain]).is_err());
+        assert!(free.select(&[1]).unwrap().drift_free);
+        // A field on a velocity no link integrates is refused.
+        assert!(m.set_restoring_field(&Task::Acrobot.height_gradient().unwrap(), &links[..1], k).is_err());
     }
 
     /// The mirrored copy predicts at (s, a) what the original predicts at (s, −a), also with a

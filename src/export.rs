@@ -146,12 +146,21 @@ mod tests {
     use super::*;
     use tch::Device;
 
-    /// A candidate with the angle prior (Acrobot) steps as a TorchScript module exactly as in
-    /// Rust: the rotation is traced, not frozen at the trace inputs.
+    /// A candidate with the angle prior (Acrobot, semi-implicit), a restoring field and a
+    /// drift-free network steps as a TorchScript module exactly as in Rust: the rotation, the
+    /// field and the second network pass are traced, not frozen at the trace inputs.
     #[test]
     fn exported_candidate_with_the_angle_prior_steps_like_the_rust_model() {
         let task = Task::Acrobot;
-        let cfg = crate::rehearsal::RedmConfig { kinematic_prior: true, kinematic_dt_scale: vec![0.5, 2.5], model_gain: vec![10.0], ..Default::default() };
+        let cfg = crate::rehearsal::RedmConfig {
+            kinematic_prior: true,
+            kinematic_dt_scale: vec![0.5, 2.5],
+            kinematic_semi_implicit: true,
+            restoring_stiffness: vec![0.2, 0.6],
+            model_free_drift: false,
+            model_gain: vec![10.0],
+            ..Default::default()
+        };
         let mut models = vec![crate::rehearsal::new_candidate(task, &cfg, Device::Cpu).unwrap()];
         let dir = tempfile::tempdir().unwrap();
         export_models(&mut models, task, dir.path()).unwrap();

@@ -168,6 +168,20 @@ pub struct RedmConfig {
     /// every oscillation, so any restoring force a candidate has swings it up by itself; off keeps
     /// the runs made before it.
     pub kinematic_semi_implicit: bool,
+    /// Beyond the paper, with `kinematic_prior`: a restoring field pulls each fresh candidate
+    /// down the gradient of the goal's height ([`Task::height_gradient`], Acrobot's tip height),
+    /// as gravity does. Its stiffness per step κ = G·dt² (G the field's acceleration per unit
+    /// gradient, dt the candidate's kinematic step) sets Δvel = −(κ/dt)·∂h/∂q; κ, not G, decides
+    /// whether the discrete step swings like a pendulum (semi-implicit Euler gains energy from
+    /// κ ≈ 1 on), so κ is what is drawn: [0] = none, one value fixed, [lo, hi] log-uniform per
+    /// candidate. Without it a random candidate's free motion is its network's drift, under which
+    /// random torque swings Acrobot up (results/kinematic_semi_implicit/).
+    pub restoring_stiffness: Vec<f64>,
+    /// Beyond the paper: false takes each candidate network's mean output at a = 0 off, so the
+    /// network is the control response alone and the free motion comes from the fixed parts
+    /// (kinematic prior, restoring field). true: the paper's generic models. Costs a second
+    /// network pass per step.
+    pub model_free_drift: bool,
     /// Beyond the paper: the policy rehearses in every candidate and in its action-mirrored twin
     /// T(s, −a) ([`GaussianEnsemble::mirrored_actions`]). Task knowledge does not fix the sign of
     /// the actuation; a set whose candidates mostly push the wrong way teaches a blind first push
@@ -233,6 +247,8 @@ impl Default for RedmConfig {
             kinematic_prior: false,
             kinematic_dt_scale: vec![1.0],
             kinematic_semi_implicit: false,
+            restoring_stiffness: vec![0.0],
+            model_free_drift: true,
             mirror_actions: false,
             model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
@@ -282,6 +298,18 @@ impl RedmConfig {
         if self.kinematic_prior && task.kinematics().is_empty() {
             bail!("key `redm.kinematic_prior`: {task} observes no position/velocity pair, so there is no kinematic prior to add; set it to false");
         }
+        match self.restoring_stiffness[..] {
+            [0.0] => {}
+            [g] | [g, _] if g > 0.0 && self.restoring_stiffness.last().is_some_and(|&hi| hi >= g) => {
+                if task.height_gradient().is_none() {
+                    bail!("key `redm.restoring_stiffness`: {task}'s goal is not a height, so there is no field to add; set it to [0.0]");
+                }
+                if !self.kinematic_prior {
+                    bail!("key `redm.restoring_stiffness`: the field's step is the kinematic prior's dt; set `redm.kinematic_prior = true` too");
+                }
+            }
+            _ => bail!("key `redm.restoring_stiffness`: expected [0.0] (none), [κ] or [lo, hi] with 0 < lo <= hi, got {:?}", self.restoring_stiffness),
+        }
         Ok(())
     }
 }
@@ -319,8 +347,13 @@ pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<Gau
     m.set_max_std(cfg.model_max_std);
     if cfg.kinematic_prior {
         let k = draw(&cfg.kinematic_dt_scale);
-        m.set_kinematic_prior(&task.kinematics().iter().map(|l| l.scaled(k)).collect::<Vec<_>>(), cfg.kinematic_semi_implicit);
+        let links: Vec<_> = task.kinematics().iter().map(|l| l.scaled(k)).collect();
+        m.set_kinematic_prior(&links, cfg.kinematic_semi_implicit);
+        if let Some(gradient) = task.height_gradient().filter(|_| cfg.restoring_stiffness[..] != [0.0]) {
+            m.set_restoring_field(&gradient, &links, draw(&cfg.restoring_stiffness))?;
+        }
     }
+    m.set_drift_free(!cfg.model_free_drift);
     Ok(m)
 }
 
@@ -1344,6 +1377,23 @@ mod tests {
         let rehearsal = fresh(&RedmConfig { model_input_scale: InputScale::Rehearsal, ..RedmConfig::default() });
         assert!((std(&rehearsal)[1] - 0.115).abs() < 0.01, "{:?}", std(&rehearsal));
         assert_eq!(std(&rehearsal)[4], 3.0, "actions keep their bound");
+    }
+
+    /// `restoring_stiffness` is refused where the goal is no height or the kinematic prior is off,
+    /// and otherwise gives each candidate its field.
+    #[test]
+    fn restoring_stiffness_is_validated_and_set() {
+        let on = RedmConfig { kinematic_prior: true, restoring_stiffness: vec![0.2, 0.6], ..RedmConfig::default() };
+        on.validate(Task::Acrobot).unwrap();
+        for (task, cfg) in [(Task::InvertedPendulum, on.clone()), (Task::Acrobot, RedmConfig { kinematic_prior: false, ..on.clone() }), (Task::Acrobot, RedmConfig { restoring_stiffness: vec![-1.0], ..on.clone() })] {
+            let err = format!("{:#}", cfg.validate(task).unwrap_err());
+            assert!(err.contains("redm.restoring_stiffness"), "{err}");
+        }
+        tch::manual_seed(0);
+        let m = new_candidate(Task::Acrobot, &on, Device::Cpu).unwrap();
+        assert!(m.vs.variables().contains_key("restoring_field"));
+        let off = new_candidate(Task::Acrobot, &RedmConfig { kinematic_prior: true, ..RedmConfig::default() }, Device::Cpu).unwrap();
+        assert!(!off.vs.variables().contains_key("restoring_field"));
     }
 
     /// `kinematic_dt_scale = [lo, hi]` gives each candidate one step multiple inside the range,

@@ -53,6 +53,23 @@ impl Link {
             Link::Angle { cos, sin, vel, dt } => Link::Angle { cos, sin, vel, dt: dt * k },
         }
     }
+
+    /// The velocity coordinate and the step length.
+    pub fn velocity(self) -> (usize, f64) {
+        match self {
+            Link::Linear { vel, dt, .. } | Link::Angle { vel, dt, .. } => (vel, dt),
+        }
+    }
+}
+
+/// One term of a gradient written in observed coordinates ([`Task::height_gradient`]):
+/// `coef · s[a]` (or `coef · s[a] · s[b]`) is part of the component that belongs to velocity `vel`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GradientTerm {
+    pub vel: usize,
+    pub coef: f64,
+    pub a: usize,
+    pub b: Option<usize>,
 }
 
 /// Gymnasium's HalfCheetah/Hopper/Walker2d forward reward is (x_after - x_before) / dt, and x is not
@@ -226,6 +243,19 @@ impl Task {
             Task::HalfCheetah => mujoco(1, 8, 0.05),
             Task::Hopper => mujoco(1, 5, 0.008),
             Task::Walker2d => mujoco(1, 8, 0.008),
+        }
+    }
+
+    /// ∂h/∂q of the height h whose threshold is the terminal function's goal, one component per
+    /// velocity coordinate, as terms of the observation (`redm.restoring_stiffness` pulls candidates
+    /// down this gradient). Acrobot: h = −cos θ1 − cos(θ1 + θ2), ∂h/∂θ1 = sin θ1 + sin(θ1 + θ2),
+    /// ∂h/∂θ2 = sin(θ1 + θ2), and sin(θ1 + θ2) = sin θ1 cos θ2 + cos θ1 sin θ2. `None` where the
+    /// goal is not a height.
+    pub fn height_gradient(self) -> Option<Vec<GradientTerm>> {
+        let term = |vel, a, b| GradientTerm { vel, coef: 1.0, a, b };
+        match self {
+            Task::Acrobot => Some(vec![term(4, 1, None), term(4, 1, Some(2)), term(4, 0, Some(3)), term(5, 1, Some(2)), term(5, 0, Some(3))]),
+            _ => None,
         }
     }
 
