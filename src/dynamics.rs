@@ -81,7 +81,7 @@ pub struct GaussianEnsemble {
     /// None: explicit for every member (`set_kinematic_prior`).
     next_velocity: Option<Tensor>,
     /// Fixed restoring field, one [o, o + o²] per member: Δs += W [s, vec(s sᵀ)] in state units,
-    /// −G·dt·∂h/∂q on the velocity coordinates (`set_restoring_field`); None: no field.
+    /// −(κ/dt)·∂h/∂q on the velocity coordinates (`set_restoring_field`); None: no field.
     restoring: Option<Tensor>,
     /// The network moves the state only through the action: its mean output at a = 0 is taken
     /// off (`set_drift_free`), so the free motion is the fixed parts' alone.
