@@ -384,7 +384,7 @@ impl GaussianEnsemble {
                 bail!("the restoring field acts on velocity {} but no kinematic link integrates it", t.vel);
             };
             let col = t.b.map_or(t.a, |b| o + t.a * o + b);
-            w[t.vel * width + col] -= (stiffness / dt * t.coef) as f32;
+            w[t.vel * width + col] -= (stiffness / dt) as f32;
         }
         let (e, od, wd) = (self.members, self.obs_dim, width as i64);
         let root = self.vs.root();
@@ -415,10 +415,8 @@ impl GaussianEnsemble {
             mean = mean - self.network(obs, &act.zeros_like()).narrow(-1, 0, out);
         }
         if let Some(f) = &self.restoring {
-            let o = self.obs_dim;
             let features = Tensor::cat(&[obs.shallow_clone(), (obs.unsqueeze(-1) * obs.unsqueeze(-2)).flatten(-2, -1)], -1);
-            let pull = features.matmul(&f.transpose(1, 2)) / self.delta_scale();
-            mean = if self.predict_reward { Tensor::cat(&[&(mean.narrow(-1, 0, o) + pull), &mean.narrow(-1, o, 1)], -1) } else { mean + pull };
+            mean = self.add_to_delta(&mean, &(features.matmul(&f.transpose(1, 2)) / self.delta_scale()));
         }
         // `set_kinematic_prior` always sets the linear part, so a rotation never comes without it.
         if let Some(k) = &self.prior {
@@ -434,14 +432,23 @@ impl GaussianEnsemble {
                 let phi = vel_from.matmul(&r.select(1, 0).transpose(1, 2));
                 fixed = fixed + obs * (phi.cos() - 1.0) + obs.matmul(&r.select(1, 1).transpose(1, 2)) * phi.sin();
             }
-            let fixed = fixed / self.delta_scale();
-            mean = if self.predict_reward { Tensor::cat(&[&(mean.narrow(-1, 0, o) + fixed), &mean.narrow(-1, o, 1)], -1) } else { mean + fixed };
+            mean = self.add_to_delta(&mean, &(fixed / self.delta_scale()));
         }
         let logvar = h.narrow(-1, out, out);
         // Soft clamp (PETS / OfflineRL-Kit): differentiable bounds that are learned.
         let logvar = &self.max_logvar - (&self.max_logvar - logvar).softplus();
         let logvar = &self.min_logvar + (logvar - &self.min_logvar).softplus();
         (mean, logvar)
+    }
+
+    /// `mean` [.., Δs | r] with `delta` [.., Δs] added to its Δs columns.
+    fn add_to_delta(&self, mean: &Tensor, delta: &Tensor) -> Tensor {
+        if self.predict_reward {
+            let o = self.obs_dim;
+            Tensor::cat(&[&(mean.narrow(-1, 0, o) + delta), &mean.narrow(-1, o, 1)], -1)
+        } else {
+            mean + delta
+        }
     }
 
     /// The MLP on standardised [s, a]: [mean | logvar] before the fixed parts and the clamp.

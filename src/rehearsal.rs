@@ -288,7 +288,9 @@ impl RedmConfig {
         if self.generator.rollout_steps != steps {
             bail!("key `redm.generator.rollout_steps`: generation rolls out `redm.generation_rollouts` trajectories of `redm.horizon` steps per epoch; set those instead (got {}, expected the unused default {steps})", self.generator.rollout_steps);
         }
-        for (key, range) in [("model_gain", &self.model_gain), ("kinematic_dt_scale", &self.kinematic_dt_scale)] {
+        let field = self.restoring_stiffness[..] != [0.0];
+        let ranges = [("model_gain", &self.model_gain), ("kinematic_dt_scale", &self.kinematic_dt_scale), ("restoring_stiffness", &self.restoring_stiffness)];
+        for (key, range) in ranges.into_iter().filter(|(key, _)| field || *key != "restoring_stiffness") {
             match range[..] {
                 [g] if g > 0.0 => {}
                 [lo, hi] if lo > 0.0 && hi >= lo => {}
@@ -298,17 +300,11 @@ impl RedmConfig {
         if self.kinematic_prior && task.kinematics().is_empty() {
             bail!("key `redm.kinematic_prior`: {task} observes no position/velocity pair, so there is no kinematic prior to add; set it to false");
         }
-        match self.restoring_stiffness[..] {
-            [0.0] => {}
-            [g] | [g, _] if g > 0.0 && self.restoring_stiffness.last().is_some_and(|&hi| hi >= g) => {
-                if task.height_gradient().is_none() {
-                    bail!("key `redm.restoring_stiffness`: {task}'s goal is not a height, so there is no field to add; set it to [0.0]");
-                }
-                if !self.kinematic_prior {
-                    bail!("key `redm.restoring_stiffness`: the field's step is the kinematic prior's dt; set `redm.kinematic_prior = true` too");
-                }
-            }
-            _ => bail!("key `redm.restoring_stiffness`: expected [0.0] (none), [κ] or [lo, hi] with 0 < lo <= hi, got {:?}", self.restoring_stiffness),
+        if field && task.height_gradient().is_none() {
+            bail!("key `redm.restoring_stiffness`: {task}'s goal is not a height, so there is no field to add; set it to [0.0]");
+        }
+        if field && !self.kinematic_prior {
+            bail!("key `redm.restoring_stiffness`: the field's step is the kinematic prior's dt; set `redm.kinematic_prior = true` too");
         }
         Ok(())
     }

@@ -62,12 +62,11 @@ impl Link {
     }
 }
 
-/// One term of a gradient written in observed coordinates ([`Task::height_gradient`]):
-/// `coef · s[a]` (or `coef · s[a] · s[b]`) is part of the component that belongs to velocity `vel`.
+/// One term of a gradient written in observed coordinates ([`Task::height_gradient`]): `s[a]`
+/// (or `s[a] · s[b]`) is part of the component that belongs to velocity `vel`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GradientTerm {
     pub vel: usize,
-    pub coef: f64,
     pub a: usize,
     pub b: Option<usize>,
 }
@@ -252,7 +251,7 @@ impl Task {
     /// ∂h/∂θ2 = sin(θ1 + θ2), and sin(θ1 + θ2) = sin θ1 cos θ2 + cos θ1 sin θ2. `None` where the
     /// goal is not a height.
     pub fn height_gradient(self) -> Option<Vec<GradientTerm>> {
-        let term = |vel, a, b| GradientTerm { vel, coef: 1.0, a, b };
+        let term = |vel, a, b| GradientTerm { vel, a, b };
         match self {
             Task::Acrobot => Some(vec![term(4, 1, None), term(4, 1, Some(2)), term(4, 0, Some(3)), term(5, 1, Some(2)), term(5, 0, Some(3))]),
             _ => None,
