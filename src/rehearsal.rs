@@ -182,6 +182,18 @@ pub struct RedmConfig {
     /// (kinematic prior, restoring field). true: the paper's generic models. Costs a second
     /// network pass per step.
     pub model_free_drift: bool,
+    /// Beyond the paper: a fresh candidate is drawn again while a constant action (−bound, 0 or
+    /// +bound on every dimension) succeeds within this many steps from more than
+    /// `open_loop_max_success` of the task's start states ([`Task::start_states`]; success is
+    /// reaching the goal where the terminal state is the goal, surviving the steps otherwise),
+    /// stepping the candidate's mean. A world that a blind push or doing nothing solves teaches
+    /// the policy to push blindly (Acrobot: from rest the zero action swings 55 of 60 M^random
+    /// candidates up, and the trained policies hold a near-constant torque; the real Acrobot
+    /// needs pumping). 0 = off, every draw kept.
+    pub open_loop_steps: i64,
+    /// See `open_loop_steps`: the largest fraction of start states a constant action may succeed
+    /// from in a kept candidate.
+    pub open_loop_max_success: f64,
     /// Beyond the paper: the policy rehearses in every candidate and in its action-mirrored twin
     /// T(s, −a) ([`GaussianEnsemble::mirrored_actions`]). Task knowledge does not fix the sign of
     /// the actuation; a set whose candidates mostly push the wrong way teaches a blind first push
@@ -249,6 +261,8 @@ impl Default for RedmConfig {
             kinematic_semi_implicit: false,
             restoring_stiffness: vec![0.0],
             model_free_drift: true,
+            open_loop_steps: 0,
+            open_loop_max_success: 0.1,
             mirror_actions: false,
             model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
@@ -303,6 +317,15 @@ impl RedmConfig {
         if field && task.height_gradient().is_none() {
             bail!("key `redm.restoring_stiffness`: {task}'s goal is not a height, so there is no field to add; set it to [0.0]");
         }
+        if self.open_loop_steps < 0 {
+            bail!("key `redm.open_loop_steps`: expected 0 (off) or a number of steps, got {}", self.open_loop_steps);
+        }
+        if self.open_loop_steps > 0 && task.start_states(1, Device::Cpu).is_none() {
+            bail!("key `redm.open_loop_steps`: {task}'s start states are not known to redm, so there is no open-loop test; set it to 0");
+        }
+        if !(0.0..=1.0).contains(&self.open_loop_max_success) {
+            bail!("key `redm.open_loop_max_success`: expected a fraction in [0, 1], got {}", self.open_loop_max_success);
+        }
         if field && !self.kinematic_prior {
             bail!("key `redm.restoring_stiffness`: the field's step is the kinematic prior's dt; set `redm.kinematic_prior = true` too");
         }
@@ -310,9 +333,58 @@ impl RedmConfig {
     }
 }
 
+/// Start states of the open-loop test (`redm.open_loop_steps`) and the most draws it makes.
+const OPEN_LOOP_STARTS: i64 = 128;
+const OPEN_LOOP_MAX_DRAWS: usize = 1000;
+
+/// A fresh candidate model ([`draw_candidate`]), drawn again while it fails the open-loop test
+/// (`redm.open_loop_steps`).
+pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<GaussianEnsemble> {
+    Ok(new_candidate_counted(task, cfg, device)?.0)
+}
+
+/// [`new_candidate`] and the number of draws it took.
+fn new_candidate_counted(task: Task, cfg: &RedmConfig, device: Device) -> Result<(GaussianEnsemble, usize)> {
+    if cfg.open_loop_steps == 0 {
+        return Ok((draw_candidate(task, cfg, device)?, 1));
+    }
+    let starts = task.start_states(OPEN_LOOP_STARTS, device).context("open-loop test without start states (validated)")?;
+    let mut fewest = f64::INFINITY;
+    for draws in 1..=OPEN_LOOP_MAX_DRAWS {
+        let m = draw_candidate(task, cfg, device)?;
+        let success = open_loop_success(&m, task, &starts, cfg.open_loop_steps);
+        if success <= cfg.open_loop_max_success {
+            return Ok((m, draws));
+        }
+        fewest = fewest.min(success);
+    }
+    bail!(
+        "key `redm.open_loop_max_success`: in none of {OPEN_LOOP_MAX_DRAWS} fresh candidates did every constant action fail from more than {} of the start states (at best a constant action succeeded from {fewest:.2}); raise it, lower `redm.open_loop_steps` or change the candidate priors",
+        cfg.open_loop_max_success
+    )
+}
+
+/// The largest fraction of `starts` from which a constant action (−bound, 0, +bound on every
+/// dimension) succeeds within `steps` steps of `model`'s mean (E = 1): reaches the goal where
+/// [`Task::terminal_is_goal`], survives the steps otherwise.
+pub fn open_loop_success(model: &GaussianEnsemble, task: Task, starts: &Tensor, steps: i64) -> f64 {
+    let (n, device) = (starts.size()[0], starts.device());
+    let b = task.action_bound();
+    let actions = Tensor::from_slice(&[-b as f32, 0.0, b as f32]).to_device(device).repeat_interleave_self_int(n, 0, None).unsqueeze(-1).repeat([1, task.act_dim() as i64]);
+    let s0 = starts.repeat([3, 1]);
+    // Given actions cover the step after the last too (the rollout's bootstrap action).
+    let given: Vec<Tensor> = (0..=steps).map(|_| actions.shallow_clone()).collect();
+    let noise: Vec<Tensor> = (0..steps).map(|_| s0.zeros_like()).collect();
+    let r = rollout(model, 3 * n, MemberDraw::PerTrajectory, Behaviour::Given(&given), task, steps, &s0, Some(&noise));
+    let (alive, term) = (r.alive.last().expect("steps >= 1"), r.terminal.last().expect("steps >= 1"));
+    let survived: Tensor = alive * (1.0 - term.to_kind(Kind::Float));
+    let success = if task.terminal_is_goal() { 1.0 - survived } else { survived };
+    success.view([3, n]).mean_dim(1, false, Kind::Float).max().double_value(&[])
+}
+
 /// A fresh candidate model (E = 1, Δs only) with the input scaler and output unit set from the
 /// task's bounds, so that the same network size suits tasks whose states differ in scale by 1000x.
-pub fn new_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<GaussianEnsemble> {
+fn draw_candidate(task: Task, cfg: &RedmConfig, device: Device) -> Result<GaussianEnsemble> {
     let dcfg = DynamicsConfig { members: 1, elites: 1, hidden: cfg.model_hidden.clone(), weight_decay: vec![0.0; cfg.model_hidden.len() + 1], predict_reward: false, ..DynamicsConfig::default() };
     let mut m = GaussianEnsemble::new(task.obs_dim() as i64, task.act_dim() as i64, &dcfg, device)?;
     let (lo, hi) = task.state_bounds();
@@ -654,6 +726,8 @@ pub struct GenerationStats {
     /// With `normalize_reward`: the fraction of live steps whose scaled reward hit the ±10 clip,
     /// averaged over the E_model epochs.
     pub reward_clip_fraction: f64,
+    /// Fresh candidates drawn until one passed the open-loop test (1 without it).
+    pub candidate_draws: usize,
     pub seconds: f64,
 }
 
@@ -769,8 +843,8 @@ pub fn likelihood_term(nll: Tensor, floor: Option<f64>) -> Tensor {
 /// by PPO against the current meta-policy, with the objective chosen by `cfg.objective`.
 pub fn generate_candidate(task: Task, cfg: &RedmConfig, sac: &Sac, guide: Option<&OfflineGuide>, device: Device) -> Result<(GaussianEnsemble, GenerationStats)> {
     let start = Instant::now();
-    let mut model = new_candidate(task, cfg, device)?;
-    let mut stats = GenerationStats::default();
+    let (mut model, draws) = new_candidate_counted(task, cfg, device)?;
+    let mut stats = GenerationStats { candidate_draws: draws, ..GenerationStats::default() };
     if let Some(g) = guide {
         let mut rng = crate::run::seed_everything(g.seed);
         stats.pretrain_epochs = model.fit(&g.data.obs, &g.data.actions, &g.data.next_obs, None, &g.pretrain, &mut rng, None)?.epochs;
@@ -1208,7 +1282,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
             "iteration" => k + 1, "models" => models.len(),
             "rc_mean" => gen.rc_mean, "re_mean" => gen.re_mean, "model_reward_mean" => gen.model_reward_mean,
             "policy_reward_in_new_model" => gen.policy_reward_in_model, "gen_policy_loss" => gen.ppo.policy_loss, "gen_value_loss" => gen.ppo.value_loss, "gen_explained_var" => gen.ppo.explained_variance,
-            "gen_approx_kl" => gen.ppo.approx_kl, "gen_lr" => gen.ppo.lr, "gen_reward_clip_fraction" => gen.reward_clip_fraction, "gen_seconds" => gen.seconds,
+            "gen_approx_kl" => gen.ppo.approx_kl, "gen_lr" => gen.ppo.lr, "gen_reward_clip_fraction" => gen.reward_clip_fraction, "gen_seconds" => gen.seconds, "gen_candidate_draws" => gen.candidate_draws,
             "model_return_mean" => mean(&pol.return_per_model), "model_return_min" => pol.return_per_model.iter().copied().fold(f64::INFINITY, f64::min),
             "model_return_max" => pol.return_per_model.iter().copied().fold(f64::NEG_INFINITY, f64::max),
             "critic_loss" => pol.critic_loss, "actor_loss" => pol.actor_loss, "alpha" => pol.alpha, "policy_seconds" => pol.seconds,
@@ -1390,6 +1464,76 @@ mod tests {
         assert!(m.vs.variables().contains_key("restoring_field"));
         let off = new_candidate(Task::Acrobot, &RedmConfig { kinematic_prior: true, ..RedmConfig::default() }, Device::Cpu).unwrap();
         assert!(!off.vs.variables().contains_key("restoring_field"));
+    }
+
+    /// `open_loop_success` is the largest fraction of starts from which a constant action
+    /// succeeds, against a step-by-step loop over the candidate's mean for each constant; the
+    /// filter keeps the first draw that passes and rejects every one before it (replayed from the
+    /// same seed: start states first, then the draws); bad values are refused by name.
+    #[test]
+    fn open_loop_test_rejects_candidates_a_constant_action_solves() {
+        let task = Task::Acrobot;
+        // The M^random Acrobot priors of configs/acrobot_random_models.toml with the restoring
+        // field of session 49: a quarter of the draws let a constant torque (or none) swing up from
+        // rest (16 of 60 in results/open_loop_filter/; 3 of these 6).
+        let cfg = RedmConfig { model_gain: vec![10.0, 30.0], model_max_std: 0.1, kinematic_prior: true, kinematic_dt_scale: vec![0.5, 2.5], kinematic_semi_implicit: true, restoring_stiffness: vec![0.2, 0.6], model_free_drift: false, ..RedmConfig::default() };
+        let steps = 60;
+        let by_hand = |m: &GaussianEnsemble, starts: &Tensor| {
+            let n = starts.size()[0];
+            [-1.0f64, 0.0, 1.0]
+                .iter()
+                .map(|&c| {
+                    let (mut s, mut reached) = (starts.shallow_clone(), Tensor::zeros([n], (Kind::Bool, Device::Cpu)));
+                    let a = Tensor::full([n, 1], c, (Kind::Float, Device::Cpu));
+                    for _ in 0..steps {
+                        s = task.clip_to_bounds(&m.step_with_noise(&s, &a, &s.zeros_like()).select(0, 0));
+                        reached = reached.logical_or(&task.terminal(&s));
+                    }
+                    reached.to_kind(Kind::Float).mean(Kind::Float).double_value(&[])
+                })
+                .fold(0.0, f64::max)
+        };
+        tch::manual_seed(3);
+        let starts = task.start_states(128, Device::Cpu).unwrap();
+        let successes: Vec<f64> = (0..6)
+            .map(|_| {
+                let m = draw_candidate(task, &cfg, Device::Cpu).unwrap();
+                let s = open_loop_success(&m, task, &starts, steps);
+                assert!((s - by_hand(&m, &starts)).abs() < 1e-6, "{s} vs {}", by_hand(&m, &starts));
+                s
+            })
+            .collect();
+        assert!(successes.iter().any(|&s| s > 0.5) && successes.iter().any(|&s| s == 0.0), "{successes:?}");
+
+        let on = RedmConfig { open_loop_steps: steps, open_loop_max_success: 0.1, ..cfg.clone() };
+        on.validate(task).unwrap();
+        let mut rejected = 0;
+        for seed in 0..4 {
+            tch::manual_seed(seed);
+            let (kept, draws) = new_candidate_counted(task, &on, Device::Cpu).unwrap();
+            tch::manual_seed(seed);
+            let starts = task.start_states(OPEN_LOOP_STARTS, Device::Cpu).unwrap();
+            for k in 1..=draws {
+                let m = draw_candidate(task, &cfg, Device::Cpu).unwrap();
+                let s = open_loop_success(&m, task, &starts, steps);
+                assert_eq!(s <= 0.1, k == draws, "seed {seed}, draw {k} of {draws}: success {s}");
+                if k == draws {
+                    let same = kept.vs.variables().iter().all(|(name, t)| t.equal(&m.vs.variables()[name]));
+                    assert!(same, "seed {seed}: the kept candidate is not the passing draw");
+                }
+            }
+            rejected += draws - 1;
+        }
+        assert!(rejected > 0, "no draw was rejected: the test does not exercise the filter");
+
+        // Surviving one step of InvertedPendulum from its ±0.01 starts is certain: nothing passes.
+        let never = RedmConfig { open_loop_steps: 1, open_loop_max_success: 0.0, ..RedmConfig::default() };
+        let err = format!("{:#}", new_candidate(Task::InvertedPendulum, &never, Device::Cpu).err().expect("no candidate passes"));
+        assert!(err.contains("redm.open_loop_max_success") && err.contains("1000"), "{err}");
+        for (t, bad) in [(task, RedmConfig { open_loop_steps: -1, ..cfg.clone() }), (task, RedmConfig { open_loop_max_success: 1.5, ..cfg.clone() }), (Task::Hopper, RedmConfig { open_loop_steps: 10, ..RedmConfig::default() })] {
+            let err = format!("{:#}", bad.validate(t).unwrap_err());
+            assert!(err.contains("redm.open_loop_"), "{err}");
+        }
     }
 
     /// `kinematic_dt_scale = [lo, hi]` gives each candidate one step multiple inside the range,

@@ -337,6 +337,30 @@ impl Task {
         }
     }
 
+    /// Whether reaching a terminal state is the task's goal (its reward is then best there), as
+    /// opposed to a failure that ends the episode.
+    pub fn terminal_is_goal(self) -> bool {
+        matches!(self, Task::MountainCar | Task::Acrobot)
+    }
+
+    /// Draws from the real environment's reset distribution (gymnasium's `reset`), [n, obs_dim]
+    /// float32; `None` for the locomotion tasks, whose resets perturb a MuJoCo keyframe that the
+    /// observation does not show. InvertedPendulum-v5: qpos, qvel ~ U(±0.01); MountainCar:
+    /// x ~ U(−0.6, −0.4), v = 0; Acrobot: θ1, θ2, θ̇1, θ̇2 ~ U(±0.1), observed as cos/sin.
+    pub fn start_states(self, n: i64, device: Device) -> Option<Tensor> {
+        let u = |cols: i64, lo: f64, hi: f64| Tensor::rand([n, cols], (Kind::Float, device)) * (hi - lo) + lo;
+        match self {
+            Task::InvertedPendulum => Some(u(4, -0.01, 0.01)),
+            Task::MountainCar => Some(Tensor::cat(&[u(1, -0.6, -0.4), Tensor::zeros([n, 1], (Kind::Float, device))], 1)),
+            Task::Acrobot => {
+                let th = u(4, -0.1, 0.1);
+                let (t1, t2) = (th.narrow(1, 0, 1), th.narrow(1, 1, 1));
+                Some(Tensor::cat(&[t1.cos(), t1.sin(), t2.cos(), t2.sin(), th.narrow(1, 2, 2)], 1))
+            }
+            Task::HalfCheetah | Task::Hopper | Task::Walker2d => None,
+        }
+    }
+
     /// Rehearsal initial states: N(0, diag(scale²)) over the state as in the paper (Section 4.1,
     /// scale 1), clipped to the state bounds so that every start is a reachable state; `scale`
     /// is [obs_dim]. An angle observed as (cos θ, sin θ) ([`Link::Angle`]) is drawn as

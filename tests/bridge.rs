@@ -158,3 +158,31 @@ fn seeded_resets_are_reproducible() {
     assert_eq!(a, c);
     assert_ne!(a, b);
 }
+
+/// `Task::start_states` (the open-loop test's starts) draws from gymnasium's reset distribution:
+/// per observed coordinate, 400 seeded resets and 4096 of redm's draws share their range and
+/// mean (uniform draws: the extremes of 400 lie within 1 % of the range's ends).
+#[test]
+fn start_states_follow_gymnasium_resets() {
+    for task in [Task::InvertedPendulum, Task::MountainCar, Task::Acrobot] {
+        let o = task.obs_dim() as i64;
+        let mut env = GymEnv::for_task(task, None).unwrap();
+        let resets: Vec<f32> = (0..400).flat_map(|seed| env.reset(Some(seed)).unwrap()).collect();
+        let gym = Tensor::from_slice(&resets).view([400, o]);
+        tch::manual_seed(0);
+        let ours = task.start_states(4096, tch::Device::Cpu).unwrap();
+        assert_eq!(ours.size(), [4096, o], "{task}");
+        assert!(!bool::try_from(task.terminal(&ours).any()).unwrap(), "{task}: a start state is terminal");
+        for j in 0..o {
+            let stats = |t: &Tensor| {
+                let c = t.select(1, j);
+                [c.min(), c.max(), c.mean(Kind::Float)].map(|v| v.double_value(&[]))
+            };
+            let (g, r) = (stats(&gym), stats(&ours));
+            let width = (r[1] - r[0]).max(g[1] - g[0]);
+            let tol = 0.05 * width + 1e-6;
+            assert!(g.iter().zip(&r).all(|(a, b)| (a - b).abs() <= tol), "{task} column {j}: gymnasium min/max/mean {g:?}, redm {r:?}");
+        }
+    }
+    assert!(Task::Hopper.start_states(1, tch::Device::Cpu).is_none());
+}
