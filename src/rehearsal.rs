@@ -187,7 +187,7 @@ pub struct RedmConfig {
     /// `open_loop_max_success` of the task's start states ([`Task::start_states`]; success is
     /// reaching the goal where the terminal state is the goal, surviving the steps otherwise),
     /// stepping the candidate's mean. A world that a blind push or doing nothing solves teaches
-    /// the policy to push blindly (Acrobot: from rest the zero action swings 55 of 60 M^random
+    /// the policy to push blindly (Acrobot: from rest the zero action swings 57 of 60 M^random
     /// candidates up, and the trained policies hold a near-constant torque; the real Acrobot
     /// needs pumping). 0 = off, every draw kept.
     pub open_loop_steps: i64,
@@ -1503,7 +1503,7 @@ mod tests {
                 s
             })
             .collect();
-        assert!(successes.iter().any(|&s| s > 0.5) && successes.iter().any(|&s| s == 0.0), "{successes:?}");
+        assert!(successes.iter().any(|&s| s > 0.5) && successes.contains(&0.0), "{successes:?}");
 
         let on = RedmConfig { open_loop_steps: steps, open_loop_max_success: 0.1, ..cfg.clone() };
         on.validate(task).unwrap();

@@ -1,7 +1,8 @@
 """From the real Acrobot's start states (hanging at rest, uniform +-0.1), how often and how fast do
 fixed policies reach the goal, in the real env at each dt and in each exported candidate of a run?
 
-Policies: `random` (uniform torque), `const+` (torque +1), `pump2+/-` (a = +-sign θ̇2) and
+Policies: `random` (uniform torque), `const+` / `const-` / `zero` (torque +1 / -1 / 0; the last two
+since session 50), `pump2+/-` (a = +-sign θ̇2) and
 `pump1+/-` (a = +-sign θ̇1). Candidates step as their mean model (eps = 0), clipped to the state
 bounds as rehearsal does. Prints "reached fraction / mean steps to the goal (T if never)" per
 policy; `--out` writes the rows as JSON.
@@ -23,6 +24,8 @@ sign = lambda x: np.sign(x) + (x == 0)
 POLICIES = {
     "random": lambda s, r: r.uniform(-1, 1, size=(len(s), 1)),
     "const+": lambda s, r: np.ones((len(s), 1)),
+    "const-": lambda s, r: -np.ones((len(s), 1)),
+    "zero": lambda s, r: np.zeros((len(s), 1)),
     "pump2+": lambda s, r: sign(s[:, 5:6]),
     "pump2-": lambda s, r: -sign(s[:, 5:6]),
     "pump1+": lambda s, r: sign(s[:, 4:5]),
