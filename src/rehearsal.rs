@@ -367,7 +367,7 @@ fn new_candidate_counted(task: Task, cfg: &RedmConfig, device: Device) -> Result
 /// The largest fraction of `starts` from which a constant action (−bound, 0, +bound on every
 /// dimension) succeeds within `steps` steps of `model`'s mean (E = 1): reaches the goal where
 /// [`Task::terminal_is_goal`], survives the steps otherwise.
-pub fn open_loop_success(model: &GaussianEnsemble, task: Task, starts: &Tensor, steps: i64) -> f64 {
+fn open_loop_success(model: &GaussianEnsemble, task: Task, starts: &Tensor, steps: i64) -> f64 {
     let (n, device) = (starts.size()[0], starts.device());
     let b = task.action_bound();
     let actions = Tensor::from_slice(&[-b as f32, 0.0, b as f32]).to_device(device).repeat_interleave_self_int(n, 0, None).unsqueeze(-1).repeat([1, task.act_dim() as i64]);
