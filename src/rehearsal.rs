@@ -83,6 +83,17 @@ pub enum FinalPolicy {
     BestInCandidates,
 }
 
+/// Where the rollouts that score every iteration's policy start (see
+/// [`RedmConfig::selection_starts`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SelectionStarts {
+    /// The rehearsal initial states (`redm.init_scale`), the starts the policy trained from.
+    Rehearsal,
+    /// The real environment's start states ([`Task::start_states`]).
+    Task,
+}
+
 /// How the model-generation objective of Eq. 3, max_M E[-r^c + λ r^e], is turned into PPO experience.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -235,6 +246,11 @@ pub struct RedmConfig {
     /// (`selection.csv`, `best-in-candidates`); 20 (= H) by default. Longer rollouts let a score
     /// see what H steps cannot, e.g. the cost of pushing that never reaches MountainCar's goal.
     pub selection_horizon: i64,
+    /// Beyond the paper: where those scoring rollouts start, `rehearsal` (the rehearsal initial
+    /// states) or `task` (the real start states of [`Task::start_states`], task knowledge the
+    /// open-loop test uses too). Acrobot's hanging start needs a pump that the rehearsal starts,
+    /// most of which already carry energy, rarely ask for.
+    pub selection_starts: SelectionStarts,
     /// PPO of model generation (the model is the agent).
     pub generator: PpoConfig,
 }
@@ -277,6 +293,7 @@ impl Default for RedmConfig {
             eval_every: 1,
             final_policy: FinalPolicy::Last,
             selection_horizon: 20,
+            selection_starts: SelectionStarts::Rehearsal,
             generator: PpoConfig { lr: 1e-3, anneal_lr: false, update_epochs: 5, minibatches: 4, hidden: vec![64, 64], ..PpoConfig::default() },
         }
     }
@@ -320,8 +337,15 @@ impl RedmConfig {
         if self.open_loop_steps < 0 {
             bail!("key `redm.open_loop_steps`: expected 0 (off) or a number of steps, got {}", self.open_loop_steps);
         }
-        if self.open_loop_steps > 0 && task.start_states(1, Device::Cpu).is_none() {
-            bail!("key `redm.open_loop_steps`: {task}'s start states are not known to redm, so there is no open-loop test; set it to 0");
+        // Zero rows: asks whether the task has start states without drawing from the generator
+        // (validation must not shift the run's random stream).
+        if task.start_states(0, Device::Cpu).is_none() {
+            if self.open_loop_steps > 0 {
+                bail!("key `redm.open_loop_steps`: {task}'s start states are not known to redm, so there is no open-loop test; set it to 0");
+            }
+            if self.selection_starts == SelectionStarts::Task {
+                bail!("key `redm.selection_starts`: {task}'s start states are not known to redm; set it to \"rehearsal\"");
+            }
         }
         if !(0.0..=1.0).contains(&self.open_loop_max_success) {
             bail!("key `redm.open_loop_max_success`: expected a fraction in [0, 1], got {}", self.open_loop_max_success);
@@ -1340,6 +1364,15 @@ fn snapshot_path(dir: &Path, k: usize) -> std::path::PathBuf {
     dir.join("checkpoints").join("snapshots").join(format!("policy_{k:03}.safetensors"))
 }
 
+/// The start states of the rollouts that score the snapshots (`redm.selection_starts`).
+fn selection_starts(task: Task, cfg: &RedmConfig, device: Device) -> Result<Tensor> {
+    let n = cfg.policy_rollouts.max(64);
+    Ok(match cfg.selection_starts {
+        SelectionStarts::Rehearsal => initial_states(task, cfg, n, device),
+        SelectionStarts::Task => task.start_states(n, device).context("selection from start states (validated)")?,
+    })
+}
+
 /// Scores every iteration's policy on the final candidate set (mean and worst per-candidate
 /// return from the same rehearsal starts; rows of `selection.csv`) and, for
 /// `final_policy = best-in-candidates`, loads the best one into `sac` and the checkpoint.
@@ -1347,7 +1380,7 @@ fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsembl
     let (task, cfg) = (config.run.task, &config.redm);
     let set = rehearsal_set(models, cfg)?;
     tch::manual_seed(config.run.seed as i64 * 1_000_003 - 2);
-    let starts = initial_states(task, cfg, cfg.policy_rollouts.max(64), device);
+    let starts = selection_starts(task, cfg, device)?;
     let mut best = (f64::NEG_INFINITY, cfg.e_total);
     let mut candidate = new_policy(config, device)?;
     for k in 1..=cfg.e_total {
@@ -1534,6 +1567,36 @@ mod tests {
             let err = format!("{:#}", bad.validate(t).unwrap_err());
             assert!(err.contains("redm.open_loop_"), "{err}");
         }
+    }
+
+    /// `selection_starts = "task"` scores from the real start states (Acrobot: every angle and
+    /// velocity within ±0.1 of hanging at rest), `"rehearsal"` from N(0, I); validation draws
+    /// nothing from the generator (it would shift the run's random stream) and refuses a task
+    /// without start states by key.
+    #[test]
+    fn selection_starts_follow_the_key_and_validation_draws_nothing() {
+        let task = Task::Acrobot;
+        let angle_and_speed = |s: &Tensor| {
+            let th = s.select(1, 1).atan2(&s.select(1, 0)).abs().max().double_value(&[]);
+            (th, s.narrow(1, 4, 2).abs().max().double_value(&[]))
+        };
+        let real = RedmConfig { selection_starts: SelectionStarts::Task, ..RedmConfig::default() };
+        let (th, speed) = angle_and_speed(&selection_starts(task, &real, Device::Cpu).unwrap());
+        assert!(th <= 0.1 + 1e-6 && speed <= 0.1 + 1e-6, "task starts: |θ| {th}, |θ̇| {speed}");
+        let (th, speed) = angle_and_speed(&selection_starts(task, &RedmConfig::default(), Device::Cpu).unwrap());
+        assert!(th > 1.0 && speed > 1.0, "rehearsal starts: |θ| {th}, |θ̇| {speed}");
+        assert_eq!(selection_starts(task, &real, Device::Cpu).unwrap().size(), [128, 6]);
+
+        let next_draw = |validate: bool| {
+            tch::manual_seed(11);
+            if validate {
+                RedmConfig { open_loop_steps: 10, ..real.clone() }.validate(task).unwrap();
+            }
+            Tensor::rand([4], (Kind::Float, Device::Cpu))
+        };
+        assert!(next_draw(true).equal(&next_draw(false)), "validation moved the generator");
+        let err = format!("{:#}", real.validate(Task::Walker2d).unwrap_err());
+        assert!(err.contains("redm.selection_starts") && err.contains("rehearsal"), "{err}");
     }
 
     /// `kinematic_dt_scale = [lo, hi]` gives each candidate one step multiple inside the range,

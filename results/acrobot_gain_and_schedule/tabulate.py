@@ -1,12 +1,13 @@
 """Tables of runs.csv: per variant and dt, mean ± std over seeds, the 2-SE test against the random
 policy (−500 on every seed and dt), the relative score against PPO's −73.5, and the paired
-difference to the shipped config (variant `g10-100`) on the seeds both have.
+difference to a base variant (default `g10-100`, the shipped config) on the seeds both have.
 
-`python3 results/acrobot_gain_and_schedule/tabulate.py results/acrobot_gain_and_schedule/runs.csv`"""
+`python3 results/acrobot_gain_and_schedule/tabulate.py results/acrobot_gain_and_schedule/runs.csv [BASE]`"""
 import csv, math, sys
 from collections import defaultdict
 
-RANDOM, EXPERT, BASE = -500.0, -73.5, "g10-100"
+RANDOM, EXPERT = -500.0, -73.5
+BASE = sys.argv[2] if len(sys.argv) > 2 else "g10-100"
 rows = list(csv.DictReader(open(sys.argv[1])))
 ret = defaultdict(dict)  # (variant, dt) -> seed -> return
 for r in rows:
