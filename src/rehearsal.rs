@@ -1374,7 +1374,7 @@ fn selection_starts(task: Task, cfg: &RedmConfig, device: Device) -> Result<Tens
 }
 
 /// Scores every iteration's policy on the final candidate set (mean and worst per-candidate
-/// return from the same rehearsal starts; rows of `selection.csv`) and, for
+/// return from the same starts, [`selection_starts`]; rows of `selection.csv`) and, for
 /// `final_policy = best-in-candidates`, loads the best one into `sac` and the checkpoint.
 fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsemble], run: &RunDir, metrics: &mut MetricsWriter, device: Device) -> Result<()> {
     let (task, cfg) = (config.run.task, &config.redm);
