@@ -94,6 +94,18 @@ pub enum SelectionStarts {
     Task,
 }
 
+/// Which members of the final candidate set score every iteration's policy (see
+/// [`RedmConfig::selection_candidates`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SelectionCandidates {
+    /// Every candidate (and mirrored twin).
+    All,
+    /// Those in which uniform random actions succeed from at most `open_loop_max_success` of the
+    /// scoring starts within `selection_horizon` steps.
+    RandomFails,
+}
+
 /// How the model-generation objective of Eq. 3, max_M E[-r^c + λ r^e], is turned into PPO experience.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -203,7 +215,8 @@ pub struct RedmConfig {
     /// needs pumping). 0 = off, every draw kept.
     pub open_loop_steps: i64,
     /// See `open_loop_steps`: the largest fraction of start states a constant action may succeed
-    /// from in a kept candidate.
+    /// from in a kept candidate; also the largest fraction random actions may succeed from in a
+    /// candidate that scores the policies (`selection_candidates = "random-fails"`).
     pub open_loop_max_success: f64,
     /// Beyond the paper: the policy rehearses in every candidate and in its action-mirrored twin
     /// T(s, −a) ([`GaussianEnsemble::mirrored_actions`]). Task knowledge does not fix the sign of
@@ -251,6 +264,12 @@ pub struct RedmConfig {
     /// open-loop test uses too). Acrobot's hanging start needs a pump that the rehearsal starts,
     /// most of which already carry energy, rarely ask for.
     pub selection_starts: SelectionStarts,
+    /// Beyond the paper: which candidates score the policies, `all` or `random-fails` (those in
+    /// which uniform random actions succeed from at most `open_loop_max_success` of the scoring
+    /// starts within `selection_horizon` steps; all of them if none does). A world that random
+    /// actions solve gives any policy a high score, so it dilutes the score's spread between
+    /// policies (Acrobot from rest: the real task is one random torque fails).
+    pub selection_candidates: SelectionCandidates,
     /// PPO of model generation (the model is the agent).
     pub generator: PpoConfig,
 }
@@ -294,6 +313,7 @@ impl Default for RedmConfig {
             final_policy: FinalPolicy::Last,
             selection_horizon: 20,
             selection_starts: SelectionStarts::Rehearsal,
+            selection_candidates: SelectionCandidates::All,
             generator: PpoConfig { lr: 1e-3, anneal_lr: false, update_epochs: 5, minibatches: 4, hidden: vec![64, 64], ..PpoConfig::default() },
         }
     }
@@ -400,10 +420,17 @@ fn open_loop_success(model: &GaussianEnsemble, task: Task, starts: &Tensor, step
     let given: Vec<Tensor> = (0..=steps).map(|_| actions.shallow_clone()).collect();
     let noise: Vec<Tensor> = (0..steps).map(|_| s0.zeros_like()).collect();
     let r = rollout(model, 3 * n, MemberDraw::PerTrajectory, Behaviour::Given(&given), task, steps, &s0, Some(&noise));
+    success_by_block(&r, task, 3).max().double_value(&[])
+}
+
+/// The fraction of the trajectories in each of `blocks` equal, consecutive row blocks of `r` that
+/// succeed by its last step: reach the goal where [`Task::terminal_is_goal`], survive otherwise.
+/// `[blocks]`.
+fn success_by_block(r: &Rollout, task: Task, blocks: i64) -> Tensor {
     let (alive, term) = (r.alive.last().expect("steps >= 1"), r.terminal.last().expect("steps >= 1"));
     let survived: Tensor = alive * (1.0 - term.to_kind(Kind::Float));
     let success = if task.terminal_is_goal() { 1.0 - survived } else { survived };
-    success.view([3, n]).mean_dim(1, false, Kind::Float).max().double_value(&[])
+    success.view([blocks, -1]).mean_dim(1, false, Kind::Float)
 }
 
 /// A fresh candidate model (E = 1, Δs only) with the input scaler and output unit set from the
@@ -1373,14 +1400,29 @@ fn selection_starts(task: Task, cfg: &RedmConfig, device: Device) -> Result<Tens
     })
 }
 
-/// Scores every iteration's policy on the final candidate set (mean and worst per-candidate
-/// return from the same starts, [`selection_starts`]; rows of `selection.csv`) and, for
+/// Scores every iteration's policy on the final candidate set, or on its members that random
+/// actions fail (`selection_candidates`; mean and worst per-candidate return from the same
+/// starts, [`selection_starts`]; rows of `selection.csv`) and, for
 /// `final_policy = best-in-candidates`, loads the best one into `sac` and the checkpoint.
 fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsemble], run: &RunDir, metrics: &mut MetricsWriter, device: Device) -> Result<()> {
     let (task, cfg) = (config.run.task, &config.redm);
     let set = rehearsal_set(models, cfg)?;
     tch::manual_seed(config.run.seed as i64 * 1_000_003 - 2);
     let starts = selection_starts(task, cfg, device)?;
+    let set = match cfg.selection_candidates {
+        SelectionCandidates::All => set,
+        SelectionCandidates::RandomFails => {
+            let success = random_success(&set, task, &starts, cfg.selection_horizon);
+            let kept: Vec<i64> = (0..set.members).filter(|&i| success[i as usize] <= cfg.open_loop_max_success).collect();
+            metrics.log("selection_candidates", &record! {"members" => set.members, "kept" => kept.clone(), "random_success" => success})?;
+            if kept.is_empty() {
+                eprintln!("selection: random actions succeed in every candidate, so all {} score the policies", set.members);
+                set
+            } else {
+                set.select(&kept)?
+            }
+        }
+    };
     let mut best = (f64::NEG_INFINITY, cfg.e_total);
     let mut candidate = new_policy(config, device)?;
     for k in 1..=cfg.e_total {
@@ -1405,6 +1447,14 @@ fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsembl
         std::fs::copy(&path, run.path.join("checkpoints").join("policy.safetensors"))?;
     }
     Ok(())
+}
+
+/// Per member of `set`, the fraction of `starts` from which uniform random actions succeed within
+/// `steps` steps ([`success_by_block`]), with the scoring rollouts' sampled noise.
+fn random_success(set: &GaussianEnsemble, task: Task, starts: &Tensor, steps: i64) -> Vec<f64> {
+    let (m, n) = (set.members, starts.size()[0]);
+    let r = rollout(set, n, MemberDraw::PerTrajectory, Behaviour::Uniform { per_state: 1, min_scale: 1.0 }, task, steps, &starts.repeat([m, 1]), None);
+    Vec::try_from(success_by_block(&r, task, m).to_kind(Kind::Double)).unwrap_or_default()
 }
 
 fn mean(xs: &[f64]) -> f64 {
@@ -1597,6 +1647,37 @@ mod tests {
         assert!(next_draw(true).equal(&next_draw(false)), "validation moved the generator");
         let err = format!("{:#}", real.validate(Task::Walker2d).unwrap_err());
         assert!(err.contains("redm.selection_starts") && err.contains("rehearsal"), "{err}");
+    }
+
+    /// `random_success` gives every member of a stacked set its own fraction of starts from which
+    /// uniform random torque swings it up: against a step-by-step Monte Carlo of each candidate
+    /// alone (its own draws, so within sampling error), on candidates that differ (session 49's
+    /// field priors: random torque swings some up from rest and not others).
+    #[test]
+    fn random_success_is_each_members_own() {
+        let task = Task::Acrobot;
+        let cfg = RedmConfig { model_gain: vec![10.0, 30.0], model_max_std: 0.1, kinematic_prior: true, kinematic_dt_scale: vec![0.5, 2.5], kinematic_semi_implicit: true, restoring_stiffness: vec![0.2, 0.6], model_free_drift: false, ..RedmConfig::default() };
+        let (steps, n) = (100, 256);
+        tch::manual_seed(5);
+        let starts = task.start_states(n, Device::Cpu).unwrap();
+        let models: Vec<GaussianEnsemble> = (0..6).map(|_| draw_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
+        let set = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap();
+        let batch = random_success(&set, task, &starts, steps);
+        assert_eq!(batch.len(), 6);
+        for (k, (m, &p)) in models.iter().zip(&batch).enumerate() {
+            let (mut s, mut reached) = (starts.shallow_clone(), Tensor::zeros([n], (Kind::Bool, Device::Cpu)));
+            for _ in 0..steps {
+                let a = Tensor::rand([n, 1], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+                s = task.clip_to_bounds(&m.step_with_noise(&s, &a, &s.randn_like()).select(0, 0));
+                reached = reached.logical_or(&task.terminal(&s));
+            }
+            let by_hand = reached.to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+            // Two independent estimates of one fraction from 256 starts each: SE of the
+            // difference at most 0.044.
+            assert!((p - by_hand).abs() < 0.15, "member {k}: {p} in the set, {by_hand} alone");
+        }
+        let (lo, hi) = batch.iter().fold((1.0f64, 0.0f64), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+        assert!(lo < 0.05 && hi > 0.4, "the test needs candidates that differ by more than the tolerance: {batch:?}");
     }
 
     /// `kinematic_dt_scale = [lo, hi]` gives each candidate one step multiple inside the range,
