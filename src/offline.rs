@@ -341,6 +341,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     if resume {
         state = rehearsal::load_state(&ck)?;
         state.check(config, &ck.join("state.json"))?;
+        run.record_resume(config)?;
         // The epoch in progress when the run died may have logged metrics: drop them.
         crate::run::prune_metrics(&run.path, "epoch", state.iterations as f64)?;
         eprintln!("resuming {} after epoch {}", run.path.display(), state.iterations);

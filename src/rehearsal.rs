@@ -1302,6 +1302,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
     if resume {
         state = load_state(&ck)?;
         state.check(config, &ck.join("state.json"))?;
+        run.record_resume(config)?;
         // The iteration in progress when the run died may have logged metrics: drop them.
         crate::run::prune_metrics(&run.path, "iteration", state.iterations as f64)?;
         // The final selection is redone at the end.

@@ -191,6 +191,25 @@ impl RunDir {
         Ok(RunDir { path })
     }
 
+    /// A resume's record, written once its checkpoint is accepted: `config.toml` becomes the
+    /// configuration the run continues with (the saved one with this command's `--set`s, e.g. a
+    /// larger `redm.e_total`, so that a later resume, `redm eval` and a reader see what ran), and
+    /// `run.json` lists the resume's time, commit and command line under `resumes`.
+    pub fn record_resume(&self, config: &Config) -> Result<()> {
+        let path = self.path.join("run.json");
+        let mut meta: Value = match std::fs::read_to_string(&path) {
+            Ok(text) => serde_json::from_str(&text).with_context(|| format!("{}: not JSON; fix or remove it to resume", path.display()))?,
+            Err(_) => serde_json::json!({}),
+        };
+        let entry = serde_json::json!({"utc": chrono::Utc::now().to_rfc3339(), "redm_commit": COMMIT, "argv": std::env::args().collect::<Vec<_>>()});
+        match meta.get_mut("resumes").and_then(Value::as_array_mut) {
+            Some(list) => list.push(entry),
+            None => meta["resumes"] = serde_json::json!([entry]),
+        }
+        crate::checkpoint::write_atomic(&self.path.join("config.toml"), config.to_toml()?.as_bytes())?;
+        write_json(&path, &meta)
+    }
+
     /// A sub-run (e.g. one seed of an experiment) with the same layout, inside this one.
     pub fn child(&self, name: &str) -> Result<RunDir> {
         let path = self.path.join(name);

@@ -57,6 +57,13 @@ fn train_writes_iterations_and_resumes() {
     let snaps: Vec<&str> = sel.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
     assert_eq!(snaps, ["1", "2"], "{sel}");
     assert!(run.join("checkpoints/snapshots/policy_002.safetensors").exists());
+    // The run's config is what it continued with, and run.json records the resume.
+    let cfg = redm::config::Config::load(Some(&run.join("config.toml")), &[]).unwrap();
+    assert_eq!(cfg.redm.e_total, 2);
+    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let resumes = meta["resumes"].as_array().unwrap();
+    assert_eq!(resumes.len(), 1, "{meta}");
+    assert!(resumes[0]["argv"].as_array().unwrap().iter().any(|a| a == "redm.e_total=2"), "{meta}");
 
     // Export, then the same observations and contexts give the same actions (1e-5) from the Rust
     // policy and from the TorchScript module loaded by a separate Python process.
@@ -200,8 +207,10 @@ fn killed_run_resumes_with_its_history() {
 
     let mut wrong = vec!["train", "--resume", run.to_str().unwrap(), "--set", "sac.hidden=[32,32]"];
     wrong.extend(TINY);
+    let before = std::fs::read(run.join("config.toml")).unwrap();
     let o = redm(&wrong, d.path());
     assert!(!o.status.success() && text(&o).contains("sac.hidden"), "{}", text(&o));
+    assert_eq!(std::fs::read(run.join("config.toml")).unwrap(), before, "a refused resume rewrote config.toml");
 
     let mut args = vec!["train", "--resume", run.to_str().unwrap()];
     args.extend(TINY);
