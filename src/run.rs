@@ -197,10 +197,7 @@ impl RunDir {
     /// `run.json` lists the resume's time, commit and command line under `resumes`.
     pub fn record_resume(&self, config: &Config) -> Result<()> {
         let path = self.path.join("run.json");
-        let mut meta: Value = match std::fs::read_to_string(&path) {
-            Ok(text) => serde_json::from_str(&text).with_context(|| format!("{}: not JSON; fix or remove it to resume", path.display()))?,
-            Err(_) => serde_json::json!({}),
-        };
+        let mut meta = if path.exists() { read_json(&path)? } else { serde_json::json!({}) };
         let entry = serde_json::json!({"utc": chrono::Utc::now().to_rfc3339(), "redm_commit": COMMIT, "argv": std::env::args().collect::<Vec<_>>()});
         match meta.get_mut("resumes").and_then(Value::as_array_mut) {
             Some(list) => list.push(entry),
