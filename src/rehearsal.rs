@@ -1310,6 +1310,11 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         resume_policy(&mut sac, &ck.join("policy.safetensors"))?;
         models = load_models(&ck.join("models"), state.iterations, task, cfg, device)?;
         random_models = load_models(&ck.join("random_models"), state.iterations, task, cfg, device)?;
+        // A kill between the checkpoint and its snapshot leaves that snapshot missing.
+        let snap = snapshot_path(&run.path, state.iterations);
+        if state.iterations > 0 && !snap.exists() {
+            write_snapshot(&ck, &snap)?;
+        }
         eprintln!("resuming {} after iteration {}", run.path.display(), state.iterations);
     }
     let mut buffer = ReplayBuffer::new(cfg.buffer_size, task.obs_dim() as i64, task.act_dim() as i64, device);
@@ -1359,8 +1364,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         state.config_hash = config.hash();
         save_checkpoint(&run.path, &sac, &buffer, &models, &random_models, &state)?;
         let snap = snapshot_path(&run.path, k + 1);
-        std::fs::create_dir_all(snap.parent().expect("snapshots dir"))?;
-        std::fs::copy(ck.join("policy.safetensors"), &snap).with_context(|| format!("writing {}", snap.display()))?;
+        write_snapshot(&ck, &snap)?;
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -1385,6 +1389,14 @@ fn plot_curves(dir: &Path) {
 pub fn rehearsal_set(models: &[GaussianEnsemble], cfg: &RedmConfig) -> Result<GaussianEnsemble> {
     let twins = if cfg.mirror_actions { models.iter().map(GaussianEnsemble::mirrored_actions).collect::<Result<Vec<_>>>()? } else { vec![] };
     GaussianEnsemble::stack(&models.iter().chain(&twins).collect::<Vec<_>>())
+}
+
+/// Copies the checkpoint's policy (in `ck`) to `snap` atomically: a kill leaves no partial file.
+fn write_snapshot(ck: &Path, snap: &Path) -> Result<()> {
+    std::fs::create_dir_all(snap.parent().expect("snapshots dir"))?;
+    let src = ck.join("policy.safetensors");
+    let bytes = std::fs::read(&src).with_context(|| format!("reading {}", src.display()))?;
+    crate::checkpoint::write_atomic(snap, &bytes).with_context(|| format!("writing {}", snap.display()))
 }
 
 /// The policy after iteration `k` (1-based) of the run in `dir`.
