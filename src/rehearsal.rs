@@ -241,6 +241,12 @@ pub struct RedmConfig {
     pub rc_horizon: i64,
     /// Trajectories per policy-optimisation epoch (spread evenly over the candidates).
     pub policy_rollouts: i64,
+    /// Beyond the paper: the fraction of those trajectories that start from the task's real start
+    /// states ([`Task::start_states`], gymnasium's reset distribution, the task knowledge that
+    /// `selection_starts = "task"` uses) instead of the rehearsal initial states; each start is
+    /// drawn from one or the other independently. 0 (the paper): N(0, diag(init_scale²)) only.
+    /// Generation keeps the rehearsal initial states either way.
+    pub policy_task_starts: f64,
     /// SAC updates per policy-optimisation epoch.
     pub sac_updates_per_epoch: usize,
     /// Capacity of the meta-policy's replay buffer (transitions).
@@ -302,6 +308,7 @@ impl Default for RedmConfig {
             model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
             generation_rollouts: 64,
+            policy_task_starts: 0.0,
             rc_samples: 1,
             rc_horizon: 1,
             policy_rollouts: 128,
@@ -366,6 +373,12 @@ impl RedmConfig {
             if self.selection_starts == SelectionStarts::Task {
                 bail!("key `redm.selection_starts`: {task}'s start states are not known to redm; set it to \"rehearsal\"");
             }
+            if self.policy_task_starts > 0.0 {
+                bail!("key `redm.policy_task_starts`: {task}'s start states are not known to redm; set it to 0");
+            }
+        }
+        if !(0.0..=1.0).contains(&self.policy_task_starts) {
+            bail!("key `redm.policy_task_starts`: expected a fraction in [0, 1], got {}", self.policy_task_starts);
         }
         if !(0.0..=1.0).contains(&self.open_loop_max_success) {
             bail!("key `redm.open_loop_max_success`: expected a fraction in [0, 1], got {}", self.open_loop_max_success);
@@ -997,10 +1010,20 @@ pub struct PolicyStats {
     pub seconds: f64,
 }
 
-/// At least `n` rehearsal initial states, rounded up to a multiple of `members` so that every
-/// candidate gets the same number of trajectories in [`add_model_rollouts`].
+/// At least `n` starts of the policy's rehearsal rollouts, rounded up to a multiple of `members`
+/// so that every candidate gets the same number of trajectories in [`add_model_rollouts`]: the
+/// rehearsal initial states, each replaced by a real start state with probability
+/// `policy_task_starts`.
 pub fn starts_for(task: Task, cfg: &RedmConfig, members: i64, n: i64, device: Device) -> Tensor {
-    initial_states(task, cfg, members * ((n + members - 1) / members), device)
+    let n = members * ((n + members - 1) / members);
+    let rehearsal = initial_states(task, cfg, n, device);
+    if cfg.policy_task_starts == 0.0 {
+        // No draws beyond the paper's, so runs without the option keep their random stream.
+        return rehearsal;
+    }
+    let real = task.start_states(n, device).expect("validated: policy_task_starts needs the task's start states");
+    let pick = Tensor::rand([n, 1], (Kind::Float, device)).lt(cfg.policy_task_starts);
+    real.where_self(&pick, &rehearsal)
 }
 
 /// Rows per chunk of [`Penalty::uncertainty`]'s full-ensemble forward.
@@ -1660,6 +1683,31 @@ mod tests {
         assert!(next_draw(true).equal(&next_draw(false)), "validation moved the generator");
         let err = format!("{:#}", real.validate(Task::Walker2d).unwrap_err());
         assert!(err.contains("redm.selection_starts") && err.contains("rehearsal"), "{err}");
+    }
+
+    /// `policy_task_starts` replaces that fraction of the policy's starts, row by row, with the
+    /// task's real start states (InvertedPendulum: every coordinate within ±0.01, which N(0, I)
+    /// rows essentially never are); 0 draws exactly the rehearsal initial states, nothing more.
+    #[test]
+    fn policy_task_starts_mix_in_the_real_start_states() {
+        let task = Task::InvertedPendulum;
+        let base = RedmConfig::default();
+        let at_rest = |s: &Tensor| s.abs().amax([1i64].as_slice(), false).le(0.01 + 1e-6).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+        tch::manual_seed(5);
+        let plain = starts_for(task, &base, 4, 4000, Device::Cpu);
+        tch::manual_seed(5);
+        assert!(plain.equal(&initial_states(task, &base, 4000, Device::Cpu)), "fraction 0 changed the draws");
+        assert_eq!(at_rest(&plain), 0.0);
+        for f in [0.3, 1.0] {
+            let mixed = starts_for(task, &RedmConfig { policy_task_starts: f, ..base.clone() }, 4, 3998, Device::Cpu);
+            assert_eq!(mixed.size(), [4000, 4]);
+            let got = at_rest(&mixed);
+            assert!((got - f).abs() < 0.03, "fraction {f}: {got} of the starts at rest");
+        }
+        for (cfg, t) in [(RedmConfig { policy_task_starts: 1.5, ..base.clone() }, task), (RedmConfig { policy_task_starts: 0.5, ..base.clone() }, Task::Walker2d)] {
+            let err = format!("{:#}", cfg.validate(t).unwrap_err());
+            assert!(err.contains("redm.policy_task_starts"), "{err}");
+        }
     }
 
     /// `random_success` gives every member of a stacked set its own fraction of starts from which
