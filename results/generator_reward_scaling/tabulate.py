@@ -1,9 +1,11 @@
 """Tables of results/generator_reward_scaling/runs.csv: per variant and parameter, mean ± std over
-seeds, the per-seed values, paired differences (norm - raw) where both variants ran a seed, and,
-where the random policy was evaluated on the same episodes (variant "random"), whether a variant's
-mean is above random + 2 SE and how many seeds are above their random episodes.
+seeds, the per-seed values, paired differences (norm - raw, or every variant - BASE when BASE is
+given; a comma-separated BASE names one per setting, the first the setting has) where both
+variants ran a seed, and, where the random policy was evaluated on the same
+episodes (variant "random"), whether a variant's mean is above random + 2 SE and how many seeds are
+above their random episodes.
 
-    python3 tabulate.py runs.csv > tables.md
+    python3 tabulate.py runs.csv [BASE[,BASE...]] > tables.md
 """
 import collections
 import csv
@@ -11,6 +13,7 @@ import statistics as st
 import sys
 
 rows = list(csv.DictReader(open(sys.argv[1] if len(sys.argv) > 1 else "runs.csv")))
+BASES = sys.argv[2].split(",") if len(sys.argv) > 2 else []
 by = collections.defaultdict(dict)  # (setting, variant) -> param -> seed -> return
 for r in rows:
     by[(r["setting"], r["variant"])].setdefault(float(r["param"]), {})[int(r["seed"])] = float(r["return"])
@@ -67,3 +70,17 @@ for setting in sorted({s for s, _ in by}):
         print(f"- {v}, per seed (parameters {', '.join(f'{p:g}' for p in params)}): " + "; ".join(f"seed {s}: " + " / ".join(f"{by[(setting, v)][p][s]:.1f}" if s in by[(setting, v)].get(p, {}) else "—" for p in params) for s in seeds))
     print()
     vs_random(setting, variants, params)
+    base = next((b for b in BASES if b in variants), None)
+    if base:
+        others = [v for v in variants if v != base]
+        print(f"Paired difference to {base} (mean ± SE over the common seeds):\n")
+        print("| parameter | " + " | ".join(f"{v} − {base} (n)" for v in others) + " |")
+        print("|---" * (len(others) + 1) + "|")
+        for p in params:
+            cells = []
+            for v in others:
+                a, b = by[(setting, v)].get(p, {}), by[(setting, base)].get(p, {})
+                diff = [a[s] - b[s] for s in sorted(set(a) & set(b))]
+                cells.append(f"{st.mean(diff):+.1f} ± {st.stdev(diff) / len(diff) ** 0.5:.1f} ({len(diff)})" if len(diff) > 1 else "—")
+            print(f"| {p:g} | " + " | ".join(cells) + " |")
+        print()
