@@ -1418,8 +1418,9 @@ pub fn rehearsal_set(models: &[GaussianEnsemble], cfg: &RedmConfig) -> Result<Ga
 fn write_snapshot(ck: &Path, snap: &Path) -> Result<()> {
     std::fs::create_dir_all(snap.parent().expect("snapshots dir"))?;
     let src = ck.join("policy.safetensors");
-    let bytes = std::fs::read(&src).with_context(|| format!("reading {}", src.display()))?;
-    crate::checkpoint::write_atomic(snap, &bytes).with_context(|| format!("writing {}", snap.display()))
+    crate::checkpoint::replace_atomically(snap, &snap.with_extension("tmp"), |tmp| {
+        std::fs::copy(&src, tmp).map(drop).with_context(|| format!("copying {} to {}", src.display(), tmp.display()))
+    })
 }
 
 /// The policy after iteration `k` (1-based) of the run in `dir`.

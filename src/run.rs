@@ -173,22 +173,22 @@ impl RunDir {
     }
 
     fn init(path: PathBuf, config: &Config, algo: &str) -> Result<RunDir> {
-        for sub in ["checkpoints", "export", "plots"] {
-            std::fs::create_dir_all(path.join(sub)).with_context(|| format!("creating {}", path.join(sub).display()))?;
-        }
-        std::fs::write(path.join("config.toml"), config.to_toml()?)
-            .with_context(|| format!("writing {}", path.join("config.toml").display()))?;
-        let meta = serde_json::json!({
+        let run = RunDir::laid_out(path)?;
+        run.write_config(config)?;
+        let meta = with_invocation(serde_json::json!({
             "algo": algo,
             "task": config.run.task.name(),
             "seed": config.run.seed,
             "redm_version": env!("CARGO_PKG_VERSION"),
-            "redm_commit": COMMIT,
             "started_utc": chrono::Utc::now().to_rfc3339(),
-            "argv": std::env::args().collect::<Vec<_>>(),
-        });
-        write_json(&path.join("run.json"), &meta)?;
-        Ok(RunDir { path })
+        }));
+        write_json(&run.path.join("run.json"), &meta)?;
+        Ok(run)
+    }
+
+    /// `config.toml`: the resolved configuration the run trains with, written atomically.
+    fn write_config(&self, config: &Config) -> Result<()> {
+        crate::checkpoint::write_atomic(&self.path.join("config.toml"), config.to_toml()?.as_bytes())
     }
 
     /// A resume's record, written once its checkpoint is accepted: `config.toml` becomes the
@@ -198,18 +198,22 @@ impl RunDir {
     pub fn record_resume(&self, config: &Config) -> Result<()> {
         let path = self.path.join("run.json");
         let mut meta = if path.exists() { read_json(&path)? } else { serde_json::json!({}) };
-        let entry = serde_json::json!({"utc": chrono::Utc::now().to_rfc3339(), "redm_commit": COMMIT, "argv": std::env::args().collect::<Vec<_>>()});
+        let entry = with_invocation(serde_json::json!({"utc": chrono::Utc::now().to_rfc3339()}));
         match meta.get_mut("resumes").and_then(Value::as_array_mut) {
             Some(list) => list.push(entry),
             None => meta["resumes"] = serde_json::json!([entry]),
         }
-        crate::checkpoint::write_atomic(&self.path.join("config.toml"), config.to_toml()?.as_bytes())?;
+        self.write_config(config)?;
         write_json(&path, &meta)
     }
 
     /// A sub-run (e.g. one seed of an experiment) with the same layout, inside this one.
     pub fn child(&self, name: &str) -> Result<RunDir> {
-        let path = self.path.join(name);
+        RunDir::laid_out(self.path.join(name))
+    }
+
+    /// `path` with its `checkpoints/`, `export/` and `plots/` folders.
+    fn laid_out(path: PathBuf) -> Result<RunDir> {
         for sub in ["checkpoints", "export", "plots"] {
             std::fs::create_dir_all(path.join(sub)).with_context(|| format!("creating {}", path.join(sub).display()))?;
         }
@@ -221,7 +225,6 @@ impl RunDir {
     }
 }
 
-/// Writes `value` as pretty JSON, atomically (a kill leaves the previous file or none).
 /// An entry of the result cache `<runs_dir>/<task>/<kind>-cache/`: its JSON file
 /// `<prefix><fnv1a of key>.json`, and the entry if that file exists and was written for `key`
 /// (`{"key": key, ...}`; None: absent or another key; an error naming the file if it is not JSON).
@@ -235,11 +238,20 @@ pub fn cache_entry(runs_dir: &Path, task: &str, kind: &str, prefix: &str, key: &
 }
 
 /// A JSON file, or an error naming it.
+/// `record` with which binary ran and how (`redm_commit`, `argv`): `run.json` and each of its
+/// `resumes`.
+fn with_invocation(mut record: Value) -> Value {
+    record["redm_commit"] = Value::from(COMMIT);
+    record["argv"] = Value::from(std::env::args().collect::<Vec<_>>());
+    record
+}
+
 pub fn read_json(path: &Path) -> Result<Value> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
 }
 
+/// Writes `value` as pretty JSON, atomically (a kill leaves the previous file or none).
 pub fn write_json(path: &Path, value: &Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     crate::checkpoint::write_atomic(path, (text + "\n").as_bytes())
