@@ -1,6 +1,6 @@
 """Real return per iteration (the runs' own evaluation after every iteration: InvertedPendulum 10
 episodes at gravity 1.0, Acrobot 5 episodes at dt 0.2), mean over seeds and every seed, with and
-without `redm.policy_task_starts = 0.5`; writes curves.png and prints the means per iteration.
+without `redm.policy_task_starts = 0.5` (Acrobot also session 54's rerun on another CPU); writes curves.png and prints the means per iteration.
 
     python3 results/policy_task_starts/curves.py   (from the repository root)"""
 import csv, glob, os, re
@@ -10,14 +10,15 @@ import matplotlib.pyplot as plt
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SETS = [  # (panel, label, glob of per-seed iteration.csv copies)
-    ("InvertedPendulum, kinematic + mirror + semi-implicit", "N(0, I) starts (session 48)", "../kinematic_semi_implicit/iterations/ip_semi_s*.csv"),
-    ("InvertedPendulum, kinematic + mirror + semi-implicit", "half from the real start (policy_task_starts 0.5)", "iterations/ip_mix0.5_s*.csv"),
-    ("Acrobot, filtered field set, H 100, 20 iterations", "N(0, I) starts (sessions 50-51)", "../selection_from_start_states/iterations/fieldolH100x20_s*.csv"),
-    ("Acrobot, filtered field set, H 100, 20 iterations", "half from the real start (policy_task_starts 0.5)", "iterations/acrobot_mix0.5_s*.csv"),
+    ("InvertedPendulum, kinematic + mirror + semi-implicit", "N(0, I) starts (session 48)", "../kinematic_semi_implicit/iterations/ip_semi_s[0-9]*.csv"),
+    ("InvertedPendulum, kinematic + mirror + semi-implicit", "half from the real start (policy_task_starts 0.5)", "iterations/ip_mix0.5_s[0-9]*.csv"),
+    ("Acrobot, filtered field set, H 100, 20 iterations", "N(0, I) starts (sessions 50-51)", "../selection_from_start_states/iterations/fieldolH100x20_s[0-9]*.csv"),
+    ("Acrobot, filtered field set, H 100, 20 iterations", "half from the real start (policy_task_starts 0.5)", "iterations/acrobot_mix0.5_s[0-9]*.csv"),
+    ("Acrobot, filtered field set, H 100, 20 iterations", "the same on a Zen-5 machine (session 54)", "iterations/acrobot_s54_mix0.5_s[0-9]*.csv"),
 ]
 panels = list(dict.fromkeys(p for p, _, _ in SETS))
 fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4))
-for (panel, label, pattern), color in zip(SETS, ["tab:gray", "tab:blue"] * 2):
+for (panel, label, pattern), color in zip(SETS, ["tab:gray", "tab:blue", "tab:gray", "tab:blue", "tab:orange"]):
     ax = axes[panels.index(panel)]
     curves = {}
     for path in sorted(glob.glob(os.path.join(HERE, pattern))):
