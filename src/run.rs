@@ -237,7 +237,6 @@ pub fn cache_entry(runs_dir: &Path, task: &str, kind: &str, prefix: &str, key: &
     (file, entry)
 }
 
-/// A JSON file, or an error naming it.
 /// `record` with which binary ran and how (`redm_commit`, `argv`): `run.json` and each of its
 /// `resumes`.
 fn with_invocation(mut record: Value) -> Value {
@@ -246,6 +245,7 @@ fn with_invocation(mut record: Value) -> Value {
     record
 }
 
+/// A JSON file, or an error naming it.
 pub fn read_json(path: &Path) -> Result<Value> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
