@@ -25,7 +25,8 @@ fn shipped_models_reproduce_their_cards() {
         let cells: Vec<&str> = row.split('|').map(str::trim).collect();
         let want: f64 = cells[2].parse().unwrap();
         // Last column: "random policy", "mean ± std".
-        let random: f64 = cells[cells.len() - 2].split('±').next().unwrap().trim().parse().unwrap_or_else(|e| panic!("{}: random-policy cell {:?}: {e}", dir.display(), cells[cells.len() - 2]));
+        let random_cell = cells[cells.len() - 2];
+        let random: f64 = random_cell.split('±').next().unwrap().trim().parse().unwrap_or_else(|e| panic!("{}: random-policy cell {random_cell:?}: {e}", dir.display()));
         let tmp = tempfile::tempdir().unwrap();
         let out = tmp.path().join("eval.json");
         let o = Command::new(env!("CARGO_BIN_EXE_redm"))

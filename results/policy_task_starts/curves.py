@@ -9,16 +9,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SETS = [  # (panel, label, glob of per-seed iteration.csv copies)
-    ("InvertedPendulum, kinematic + mirror + semi-implicit", "N(0, I) starts (session 48)", "../kinematic_semi_implicit/iterations/ip_semi_s[0-9]*.csv"),
-    ("InvertedPendulum, kinematic + mirror + semi-implicit", "half from the real start (policy_task_starts 0.5)", "iterations/ip_mix0.5_s[0-9]*.csv"),
-    ("Acrobot, filtered field set, H 100, 20 iterations", "N(0, I) starts (sessions 50-51)", "../selection_from_start_states/iterations/fieldolH100x20_s[0-9]*.csv"),
-    ("Acrobot, filtered field set, H 100, 20 iterations", "half from the real start (policy_task_starts 0.5)", "iterations/acrobot_mix0.5_s[0-9]*.csv"),
-    ("Acrobot, filtered field set, H 100, 20 iterations", "the same on a Zen-5 machine (session 54)", "iterations/acrobot_s54_mix0.5_s[0-9]*.csv"),
+SETS = [  # (panel, label, glob of per-seed iteration.csv copies, colour)
+    ("InvertedPendulum, kinematic + mirror + semi-implicit", "N(0, I) starts (session 48)", "../kinematic_semi_implicit/iterations/ip_semi_s[0-9]*.csv", "tab:gray"),
+    ("InvertedPendulum, kinematic + mirror + semi-implicit", "half from the real start (policy_task_starts 0.5)", "iterations/ip_mix0.5_s[0-9]*.csv", "tab:blue"),
+    ("Acrobot, filtered field set, H 100, 20 iterations", "N(0, I) starts (sessions 50-51)", "../selection_from_start_states/iterations/fieldolH100x20_s[0-9]*.csv", "tab:gray"),
+    ("Acrobot, filtered field set, H 100, 20 iterations", "half from the real start (policy_task_starts 0.5)", "iterations/acrobot_mix0.5_s[0-9]*.csv", "tab:blue"),
+    ("Acrobot, filtered field set, H 100, 20 iterations", "the same on a Zen-5 machine (session 54)", "iterations/acrobot_s54_mix0.5_s[0-9]*.csv", "tab:orange"),
 ]
-panels = list(dict.fromkeys(p for p, _, _ in SETS))
+panels = list(dict.fromkeys(p for p, _, _, _ in SETS))
 fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4))
-for (panel, label, pattern), color in zip(SETS, ["tab:gray", "tab:blue", "tab:gray", "tab:blue", "tab:orange"]):
+for panel, label, pattern, color in SETS:
     ax = axes[panels.index(panel)]
     curves = {}
     for path in sorted(glob.glob(os.path.join(HERE, pattern))):
