@@ -20,7 +20,9 @@
 # (kl rerun in session 34 on another machine), avg / avg1 (sac.average_tau = 0.005 / 0.001: the
 # deployed policy is a Polyak average of the actor and encoder weights; training is unchanged, session 42),
 # regret (redm.objective = "regret" with lambda 1: the model earns the best of N random H-step
-# trajectories' return minus the policy's, both as its PPO experience; session 43).
+# trajectories' return minus the policy's, both as its PPO experience; session 43), mix / regret-mix
+# (redm.policy_task_starts = 0.5: half the policy's rehearsal rollouts start from the real start
+# state; regret-mix on top of regret; session 55).
 # Every evaluation is 10 episodes. JOBS lists "variant seed" pairs (default norm and rc5 x 0-4).
 # Two workers share a job queue; every finished job appends its rows to runs_pending.csv and its
 # iteration.csv to iterations/, so a cut-off keeps what finished.
@@ -69,7 +71,9 @@ job() {
     avg) extra=(--set sac.average_tau=0.005);;
     avg1) extra=(--set sac.average_tau=0.001);;
     regret) extra=(--set 'redm.objective="regret"' --set redm.lambda=1.0);;
-    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl, kl-s34, adaptive, avg, avg1 or regret, not $v" >&2; return 1;;
+    mix) extra=(--set redm.policy_task_starts=0.5);;
+    regret-mix) extra=(--set 'redm.objective="regret"' --set redm.lambda=1.0 --set redm.policy_task_starts=0.5);;
+    *) echo "variant must be norm, rc5, best, ph20, ph20l, std, kl, kl-s34, adaptive, avg, avg1, regret, mix or regret-mix, not $v" >&2; return 1;;
   esac
   local t0=$SECONDS eval_seed=$((eval_base + s))
   "$redm" train --task "$task" --seed "$s" --threads 1 --config "$root/$config" \
