@@ -54,7 +54,7 @@ case $task in
   acrobot) config=configs/acrobot_random_models.toml; params=(0.15 0.2 0.25 0.3 0.4); eval_base=20000; tag=acrobot_generated;;
 esac
 [ -f "$queue" ] || if [ -n "${JOBS:-}" ]; then tr ',' '\n' <<< "$JOBS"; else for s in 0 1 2 3 4; do for v in norm rc5; do echo "$v $s"; done; done; fi > "$queue"
-redm=${REDM:-$root/target/release/redm}; bin=$(git -C "$root" rev-parse --short HEAD)
+redm=${REDM:-$root/target/release/redm}
 machine="$(grep -m1 'model name' /proc/cpuinfo | sed 's/.*: //;s/(R)//g;s/ Processor//') $(nproc)-core"
 job() {
   local v=$1 s=$2 dir="$runs/$1_s$2" extra=()
@@ -80,6 +80,8 @@ job() {
     "${sched[@]}" --set eval.episodes=5 \
     --set "run.runs_dir=\"$dir\"" "${extra[@]}" > "$dir.train.log" 2>&1
   local train_s=$((SECONDS - t0)) run; run=$(ls -d "$dir/$task"/redm/*/ | head -1)
+  # The commit the binary was built from (run.json), not the checkout's HEAD: REDM may be a copy.
+  local bin; bin=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['redm_commit'][:7])" "$run/run.json")
   for p in "${params[@]}"; do
     "$redm" eval --policy "$run" --task "$task" --param "$p" --episodes 10 --seed "$eval_seed" --threads 1 --quiet --out "$dir.eval_$p.json"
     local ret; ret=$(python3 -c "import json,sys; print(round(json.load(open(sys.argv[1]))['result']['mean'],2))" "$dir.eval_$p.json")
