@@ -1,0 +1,38 @@
+"""How the rehearsed InvertedPendulum policies fail in the real environment.
+
+For every seed's run under RUNS/runs_s{S}/ (the layout of the session-55/56 probe scripts), plays
+the exported policy (export/policy.pt, `scripts/redm_policy.py`) for 5 episodes at gravity 1.0,
+episode i seeded 20000 + S + i, and prints the step the episode ends at, the final state
+[x, theta, xdot, thetadot] and the largest |x| reached. The cart's rail is [-1, 1]: an episode
+that ends at |x| = 1.0 ran into the rail's end, where the cart stops and the pole falls.
+
+    python results/ip_failure_modes/failures.py RUNS 0,1,2
+"""
+import glob
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "scripts"))
+import gymnasium as gym  # noqa: E402
+import redm_envs  # noqa: E402
+from redm_policy import RedmPolicy  # noqa: E402
+
+redm_envs.register_all()
+root, seeds = sys.argv[1], [int(s) for s in sys.argv[2].split(",")]
+env = gym.make("redm/InvertedPendulum-v5", gravity_scale=1.0)
+for s in seeds:
+    policy = RedmPolicy(glob.glob(f"{root}/runs_s{s}/inverted-pendulum/*/*/export")[0])
+    for ep in range(5):
+        obs, _ = env.reset(seed=20000 + s + ep)
+        policy.reset()
+        xs = []
+        for t in range(1000):
+            obs, _, term, trunc, _ = env.step(np.clip(policy.act(obs), -3, 3))
+            xs.append(obs[0])
+            if term or trunc:
+                break
+        x, th, xd, thd = obs
+        rail = "rail" if np.abs(xs).max() > 0.99 and t < 999 else ""
+        print(f"seed {s} ep {ep}: T {t + 1:4d}  end x {x:+.2f} th {th:+.2f} xd {xd:+.2f} thd {thd:+.2f}  max|x| {np.abs(xs).max():.2f} {rail}")
