@@ -1,7 +1,8 @@
 """One-step response of the real InvertedPendulum and of a run's final candidates.
 
-Prints, at rest, d(next obs)/da per unit action (half the difference between a = +1 and a = -1)
-and the free change of thetadot at theta = 0.1 (a = 0, minus the same at rest): the real cart
+Prints, at rest, d(next obs)/da per unit action (half the difference between a = +1 and a = -1),
+the free change of xdot at rest (a = 0; 0 for the real pendulum, whose upright rest is an
+equilibrium) and the free change of thetadot at theta = 0.1 (a = 0, minus the same at rest): the real cart
 pushed right turns the pole the other way (xdot and thetadot respond with opposite signs) and a
 tilt grows by itself (the upright state is unstable). Each candidate (export/models/model_*.pt,
 mean step, zero noise) is marked `opp` or `same` by the signs of its xdot / thetadot response;
@@ -35,11 +36,11 @@ def real(obs, a):
 def response(step):
     rest, tilt = [0.0, 0.0, 0.0, 0.0], [0.0, 0.1, 0.0, 0.0]
     da = (step(rest, 1.0) - step(rest, -1.0)) / 2
-    return da, step(tilt, 0.0)[3] - step(rest, 0.0)[3]
+    return da, step(tilt, 0.0)[3] - step(rest, 0.0)[3], step(rest, 0.0)[2]
 
 
-def describe(da, tilt):
-    return f"{'opp ' if da[2] * da[3] < 0 else 'same'} (xdot {da[2]:+.2f}, thdot {da[3]:+.2f}) tilt {tilt:+.2f}"
+def describe(da, tilt, drift):
+    return f"{'opp ' if da[2] * da[3] < 0 else 'same'} (xdot {da[2]:+.2f}, thdot {da[3]:+.2f}) tilt {tilt:+.2f} drift {drift:+.2f}"
 
 
 print("real:", describe(*response(real)))
