@@ -3,7 +3,8 @@
 For every seed's run under RUNS/runs_s{S}/ (the layout of the session-55/56 probe scripts), plays
 the exported policy (export/policy.pt, `scripts/redm_policy.py`) for 5 episodes at gravity 1.0,
 episode i seeded 20000 + S + i, and prints the step the episode ends at, the final state
-[x, theta, xdot, thetadot] and the largest |x| reached. The cart's rail is [-1, 1]: an episode
+[x, theta, xdot, thetadot], |x| after 20 steps (where the episode lasts that long) and the
+largest |x| reached. The cart's rail is [-1, 1]: an episode
 that ends at |x| = 1.0 ran into the rail's end, where the cart stops and the pole falls.
 
     python results/ip_failure_modes/failures.py RUNS 0,1,2
@@ -35,4 +36,5 @@ for s in seeds:
                 break
         x, th, xd, thd = obs
         rail = "rail" if np.abs(xs).max() > 0.99 and t < 999 else ""
-        print(f"seed {s} ep {ep}: T {t + 1:4d}  end x {x:+.2f} th {th:+.2f} xd {xd:+.2f} thd {thd:+.2f}  max|x| {np.abs(xs).max():.2f} {rail}")
+        x20 = f"{abs(xs[19]):.2f}" if len(xs) >= 20 else "  - "
+        print(f"seed {s} ep {ep}: T {t + 1:4d}  end x {x:+.2f} th {th:+.2f} xd {xd:+.2f} thd {thd:+.2f}  |x|@20 {x20}  max|x| {np.abs(xs).max():.2f} {rail}")
