@@ -16,25 +16,18 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "scripts"))
-import gymnasium as gym  # noqa: E402
 import redm_envs  # noqa: E402
+from analysis import real_rollout  # noqa: E402
 from redm_policy import RedmPolicy  # noqa: E402
 
-redm_envs.register_all()
 root, seeds = sys.argv[1], [int(s) for s in sys.argv[2].split(",")]
-env = gym.make("redm/InvertedPendulum-v5", gravity_scale=1.0)
+env = redm_envs.make("redm/InvertedPendulum-v5", gravity_scale=1.0)
 for s in seeds:
     policy = RedmPolicy(glob.glob(f"{root}/runs_s{s}/inverted-pendulum/*/*/export")[0])
     for ep in range(5):
-        obs, _ = env.reset(seed=20000 + s + ep)
-        policy.reset()
-        xs = []
-        for t in range(1000):
-            obs, _, term, trunc, _ = env.step(np.clip(policy.act(obs), -3, 3))
-            xs.append(obs[0])
-            if term or trunc:
-                break
-        x, th, xd, thd = obs
-        rail = "rail" if np.abs(xs).max() > 0.99 and t < 999 else ""
-        x20 = f"{abs(xs[19]):.2f}" if len(xs) >= 20 else "  - "
-        print(f"seed {s} ep {ep}: T {t + 1:4d}  end x {x:+.2f} th {th:+.2f} xd {xd:+.2f} thd {thd:+.2f}  |x|@20 {x20}  max|x| {np.abs(xs).max():.2f} {rail}")
+        states, actions, _ = real_rollout(policy, env, 20000 + s + ep, 1000)
+        x, th, xd, thd = states[-1]
+        xs = np.abs(states[1:, 0])
+        rail = "rail" if xs.max() > 0.99 and len(actions) < 1000 else ""
+        x20 = f"{xs[19]:.2f}" if len(xs) >= 20 else "  - "
+        print(f"seed {s} ep {ep}: T {len(actions):4d}  end x {x:+.2f} th {th:+.2f} xd {xd:+.2f} thd {thd:+.2f}  |x|@20 {x20}  max|x| {xs.max():.2f} {rail}")

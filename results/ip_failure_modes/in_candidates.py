@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "scripts"))
+from analysis import load_models  # noqa: E402
 from redm_policy import RedmPolicy  # noqa: E402
 
 root, seeds = sys.argv[1], [int(s) for s in sys.argv[2].split(",")]
@@ -25,8 +26,7 @@ for s in seeds:
     export = glob.glob(f"{root}/runs_s{s}/inverted-pendulum/*/*/export")[0]
     policy = RedmPolicy(export)
     survived, worlds, lines = 0, 0, []
-    for path in sorted(glob.glob(f"{export}/models/model_*.pt")):
-        model = torch.jit.load(path)
+    for k, model in enumerate(load_models(f"{export}/models")):
         for sign in (1.0, -1.0):
             ends = []
             for _ in range(3):
@@ -44,6 +44,6 @@ for s in seeds:
                 ends.append(f"T {t + 1:3d} x20 {'  -  ' if x20 is None else f'{x20:+.2f}'}")
             worlds += 1
             survived += any(e.startswith("T 300") for e in ends)
-            lines.append(f"  {os.path.basename(path)[:-3]}{'+' if sign > 0 else '-'}: " + " | ".join(ends))
+            lines.append(f"  model_{k:03d}{'+' if sign > 0 else '-'}: " + " | ".join(ends))
     print(f"seed {s}: survives 300 steps in {survived} of {worlds} worlds")
     print("\n".join(lines))

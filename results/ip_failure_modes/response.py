@@ -20,11 +20,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "scripts"))
-import gymnasium as gym  # noqa: E402
 import redm_envs  # noqa: E402
+from analysis import load_models  # noqa: E402
 
-redm_envs.register_all()
-env = gym.make("redm/InvertedPendulum-v5", gravity_scale=1.0).unwrapped
+env = redm_envs.make("redm/InvertedPendulum-v5", gravity_scale=1.0).unwrapped
 
 
 def real(obs, a):
@@ -49,8 +48,7 @@ folder = sys.argv[3] if len(sys.argv) > 3 else "models"
 for s in seeds:
     export = glob.glob(f"{root}/runs_s{s}/inverted-pendulum/*/*/export")[0]
     marks = []
-    for path in sorted(glob.glob(f"{export}/{folder}/model_*.pt")):
-        model = torch.jit.load(path)
+    for model in load_models(f"{export}/{folder}"):
 
         def step(obs, a, model=model):
             with torch.no_grad():

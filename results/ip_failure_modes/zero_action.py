@@ -11,12 +11,10 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "scripts"))
-import gymnasium as gym  # noqa: E402
 import redm_envs  # noqa: E402
 
-redm_envs.register_all()
 for g in [0.5, 1.0, 1.5]:
-    env = gym.make("redm/InvertedPendulum-v5", gravity_scale=g)
+    env = redm_envs.make("redm/InvertedPendulum-v5", gravity_scale=g)
     steps = []
     for seed in range(50):
         env.reset(seed=seed)
