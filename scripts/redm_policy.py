@@ -281,6 +281,13 @@ class RedmActor(nn.Module):
             raise ValueError(f"unknown encoder kind {enc['kind']!r} in policy.json")
         a = arch["actor"]
         self.actor = TanhGaussianActor(obs_dim + z_dim, a["hidden"], act_dim, spec["action_bound"], a["log_std_min"], a["log_std_max"])
+        # `sac.mirror_policy`: the deployed policy is the mirror-symmetric part (redm's
+        # `Sac::deployed_dist`); signs of obs and action, the window's (s, a, s' - s) from them.
+        mirror = spec.get("mirror")
+        self.mirror = None
+        if mirror is not None:
+            obs_s, act_s = torch.tensor(mirror["obs"], dtype=torch.float32), torch.tensor(mirror["act"], dtype=torch.float32)
+            self.mirror = (obs_s, act_s, torch.cat([obs_s, act_s, obs_s]))
 
     @classmethod
     def from_export(cls, export_dir):
@@ -291,12 +298,20 @@ class RedmActor(nn.Module):
         module.load_state_dict(load_safetensors(os.path.join(export_dir, spec["weights"])), strict=True)
         return module
 
-    def forward(self, obs, window, valid):
-        """valid: float 0/1 (as policy.pt takes it) or bool."""
+    def dist(self, obs, window, valid):
+        """The actor's pre-tanh (mean, log-std) at obs with its context window."""
         x = obs
         if self.encoder is not None:
             x = torch.cat([obs, self.encoder(window, valid > 0.5)], -1)
-        mean, log_std = self.actor(x)
+        return self.actor(x)
+
+    def forward(self, obs, window, valid):
+        """valid: float 0/1 (as policy.pt takes it) or bool."""
+        mean, log_std = self.dist(obs, window, valid)
+        if self.mirror is not None:
+            obs_s, act_s, feat_s = self.mirror
+            mean_m, log_std_m = self.dist(obs * obs_s, window * feat_s, valid)
+            mean, log_std = 0.5 * (mean + act_s * mean_m), 0.5 * (log_std + log_std_m)
         return torch.cat([self.actor.bound * torch.tanh(mean), mean, log_std], -1)
 
 

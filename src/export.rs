@@ -60,14 +60,9 @@ fn trace(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
     let module = tch::no_grad(|| {
         CModule::create_by_tracing("RedmPolicy", "forward", &inputs, &mut |x: &[Tensor]| {
             let valid = x[2].gt(0.5);
-            let z = sac.context(Some((&x[1], &valid)));
-            let input = match z {
-                Some(z) => Tensor::cat(&[&x[0], &z], -1),
-                None => x[0].shallow_clone(),
-            };
-            let (mean, log_std) = sac.actor.dist(&input);
+            let (mean, log_std) = sac.deployed_dist(&x[0], Some((&x[1], &valid)));
             // TorchScript methods exported by tch return one tensor: [action | mean | log_std].
-            vec![Tensor::cat(&[sac.actor.act_deterministic(&input), mean, log_std], -1)]
+            vec![Tensor::cat(&[sac.actor.squash(&mean), mean, log_std], -1)]
         })
     })
     .context("tracing the policy")?;
@@ -94,6 +89,7 @@ fn write_spec(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
             "action": [0, a], "mean": [a, 2 * a], "log_std": [2 * a, 3 * a]},
             "meaning": "columns [0, a): deterministic action bound * tanh(mean) in the env's bounds; [a, 2a): mean and [2a, 3a): log-std of the pre-tanh Gaussian"},
         "context_len": sac.context_len,
+        "mirror": sac.cfg.mirror_policy.then(|| task.mirror()).flatten(),
         "action_bound": task.action_bound(),
         "weights": WEIGHTS_FILE,
         "architecture": {

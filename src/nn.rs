@@ -145,9 +145,9 @@ impl TanhGaussianActor {
         ActorSample { action: u.tanh() * self.bound, log_prob, mean_action: mean.tanh() * self.bound }
     }
 
-    /// Deterministic evaluation action.
-    pub fn act_deterministic(&self, x: &Tensor) -> Tensor {
-        self.dist(x).0.tanh() * self.bound
+    /// The action of a pre-tanh value (the deterministic action of a mean): bound · tanh(u).
+    pub fn squash(&self, u: &Tensor) -> Tensor {
+        u.tanh() * self.bound
     }
 
     /// log π(action | x) of a given in-bounds action (clamped away from ±bound).

@@ -1301,7 +1301,7 @@ pub struct Trained {
 pub fn new_policy(config: &Config, device: Device) -> Result<Sac> {
     let task = config.run.task;
     let plain = !config.offline.dataset.is_empty() && config.offline.algo == crate::offline::OfflineAlgo::Mopo;
-    Sac::new(task.obs_dim() as i64, task.act_dim() as i64, task.action_bound(), &config.sac, (!plain).then_some(&config.encoder), device)
+    Sac::new(task.obs_dim() as i64, task.act_dim() as i64, task.action_bound(), &config.sac, (!plain).then_some(&config.encoder), device)?.with_mirror(task)
 }
 
 /// The final policy of a finished run directory (`checkpoints/policy.safetensors`), built by

@@ -80,6 +80,15 @@ pub struct ForwardProxy {
     pub weight: f64,
 }
 
+/// A reflection of a task's observation and action, coordinate by coordinate (each sign ±1):
+/// (s, a) ↦ (obs ⊙ s, act ⊙ a). [`Task::mirror`] gives one that the real dynamics, the reward,
+/// the terminal function, the state bounds and the reset distribution all commute with.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Mirror {
+    pub obs: Vec<f64>,
+    pub act: Vec<f64>,
+}
+
 impl Task {
     pub const ALL: [Task; 6] = [
         Task::InvertedPendulum,
@@ -242,6 +251,19 @@ impl Task {
             Task::HalfCheetah => mujoco(1, 8, 0.05),
             Task::Hopper => mujoco(1, 5, 0.008),
             Task::Walker2d => mujoco(1, 8, 0.008),
+        }
+    }
+
+    /// The task's mirror symmetry, if it has one (`sac.mirror_policy`): InvertedPendulum reflected
+    /// about the rail's centre (cart and pole coordinates and the force all negated); Acrobot
+    /// reflected about the vertical (both angles, so their sines, and both velocities and the
+    /// torque negated, the cosines kept). `None` for MountainCar (the hill and the goal are on
+    /// one side) and the locomotion tasks (the reward runs forward).
+    pub fn mirror(self) -> Option<Mirror> {
+        match self {
+            Task::InvertedPendulum => Some(Mirror { obs: vec![-1.0; 4], act: vec![-1.0] }),
+            Task::Acrobot => Some(Mirror { obs: vec![1.0, -1.0, 1.0, -1.0, -1.0, -1.0], act: vec![-1.0] }),
+            Task::MountainCar | Task::HalfCheetah | Task::Hopper | Task::Walker2d => None,
         }
     }
 
@@ -502,5 +524,41 @@ mod tests {
         let r: Vec<f32> = Vec::try_from(Task::MountainCar.reward(&s, &a, &s_next)).unwrap();
         assert!((r[0] - (100.0 - 0.4)).abs() < 1e-5, "{r:?}");
         assert!((r[1] + 0.025).abs() < 1e-6, "{r:?}");
+    }
+
+    /// [`Task::mirror`] maps the task knowledge onto itself: signs ±1 of the right dims, the same
+    /// reward and terminal flag at mirrored steps (terminal and live ones both present), bounds and
+    /// reset ranges that map onto themselves. The real dynamics: `tests/bridge.rs`.
+    #[test]
+    fn mirrors_leave_reward_terminal_bounds_and_starts_unchanged() {
+        let mut with_mirror = 0;
+        for t in Task::ALL {
+            let Some(m) = t.mirror() else { continue };
+            with_mirror += 1;
+            assert_eq!((m.obs.len(), m.act.len()), (t.obs_dim(), t.act_dim()), "{t}");
+            assert!(m.obs.iter().chain(&m.act).all(|x| x.abs() == 1.0), "{t}");
+            let (lo, hi) = t.state_bounds();
+            for i in 0..t.obs_dim() {
+                let (a, b) = (m.obs[i] * lo[i], m.obs[i] * hi[i]);
+                assert_eq!((a.min(b), a.max(b)), (lo[i], hi[i]), "{t} bound {i}");
+            }
+            let row = |v: &[f64]| Tensor::from_slice(v).to_kind(Kind::Float).unsqueeze(0);
+            let (mo, ma) = (row(&m.obs), row(&m.act));
+            tch::manual_seed(0);
+            let wide = Tensor::full([t.obs_dim() as i64], 3.0, (Kind::Float, Device::Cpu));
+            let (s, s_next) = (t.initial_states(4000, &wide, Device::Cpu), t.initial_states(4000, &wide, Device::Cpu));
+            let a = (Tensor::rand([4000, t.act_dim() as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0) * t.action_bound();
+            let (r, done) = t.outcome(&s, &a, &s_next);
+            let (r_m, done_m) = t.outcome(&(&s * &mo), &(&a * &ma), &(&s_next * &mo));
+            assert!(r.allclose(&r_m, 1e-6, 1e-6, false), "{t}: reward");
+            assert!(bool::try_from(done.eq_tensor(&done_m).all()).unwrap(), "{t}: terminal");
+            let share = f64::try_from(done.to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+            assert!(share > 0.01 && share < 0.99, "{t}: terminal share {share}");
+            let starts = t.start_states(4000, Device::Cpu).unwrap();
+            let range = |x: &Tensor| (x.amin(&[0i64][..], false), x.amax(&[0i64][..], false));
+            let ((lo, hi), (lo_m, hi_m)) = (range(&starts), range(&(&starts * &mo)));
+            assert!(lo.allclose(&lo_m, 0.0, 2e-3, false) && hi.allclose(&hi_m, 0.0, 2e-3, false), "{t}: reset ranges");
+        }
+        assert_eq!(with_mirror, 2);
     }
 }

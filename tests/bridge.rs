@@ -186,3 +186,52 @@ fn start_states_follow_gymnasium_resets() {
     }
     assert!(Task::Hopper.start_states(1, tch::Device::Cpu).is_none());
 }
+
+/// `Task::mirror` is a symmetry of the real dynamics: from a state and its mirror image, an action
+/// and its mirror lead to mirror-image observations (InvertedPendulum at gravity 1.5 through MuJoCo's
+/// `set_state`, Acrobot at dt 0.3 through its state), and the action with the wrong sign does not.
+/// Acrobot's is exact; InvertedPendulum's is up to its model file's pole, which leans 1 mm to +x
+/// over its 0.6 m (`cpole` fromto `0 0 0 0.001 0 0.6`), so upright is not quite an equilibrium.
+#[test]
+fn mirrors_commute_with_the_real_dynamics() {
+    for (task, param, tol) in [(Task::InvertedPendulum, 1.5, 0.02), (Task::Acrobot, 0.3, 1e-9)] {
+        let m = task.mirror().unwrap();
+        let code = format!(
+            r#"
+import numpy as np, redm_envs
+mo, ma = np.array({obs:?}), np.array({act:?})
+env = redm_envs.make("{id}", {key}={param}).unwrapped
+rng = np.random.default_rng(0)
+def step_from(obs, a):
+    env.reset(seed=0)
+    if hasattr(env, "set_state"):
+        env.set_state(obs[:2], obs[2:])
+    else:
+        env.state = np.array([np.arctan2(obs[1], obs[0]), np.arctan2(obs[3], obs[2]), obs[4], obs[5]])
+    return np.asarray(env.step(a.astype(np.float32))[0], dtype=np.float64)
+def draw():
+    if hasattr(env, "set_state"):
+        return np.concatenate([rng.uniform(-0.5, 0.5, 1), rng.uniform(-0.15, 0.15, 1), rng.uniform(-1, 1, 2)])
+    t = rng.uniform(-np.pi, np.pi, 2)
+    return np.concatenate([[np.cos(t[0]), np.sin(t[0]), np.cos(t[1]), np.sin(t[1])], rng.uniform(-3, 3, 2)])
+same = wrong = 0.0
+for i in range(20):
+    s, a = draw(), rng.uniform(-{bound}, {bound}, len(ma))
+    ref = mo * step_from(s, a)
+    same = max(same, np.abs(step_from(mo * s, ma * a) - ref).max())
+    wrong = max(wrong, np.abs(step_from(mo * s, -ma * a) - ref).max())
+assert same < {tol} and wrong > 0.1, ("{id}", same, wrong)
+"#,
+            obs = m.obs,
+            act = m.act,
+            id = task.gym_id(),
+            key = task.param().name,
+            bound = task.action_bound(),
+        );
+        with_python(|py| {
+            let code = CString::new(code).unwrap();
+            py.run(&code, None, None).map_err(|e| redm::gym::py_error(py, e, "mirror symmetry"))
+        })
+        .unwrap();
+    }
+}

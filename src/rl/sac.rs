@@ -18,6 +18,7 @@ use crate::record;
 use crate::rl::buffer::{Batch, ReplayBuffer};
 use crate::rl::{log_eval, OnlineReport, OnlineSpec};
 use crate::run::RunDir;
+use crate::tasks::{Mirror, Task};
 use anyhow::{bail, Result};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -51,6 +52,12 @@ pub struct SacConfig {
     /// exports and the finished run's policy use it while training goes on with θ (not in SAC or
     /// the paper: it damps the policy's swings between nearby updates). 0 = the last weights.
     pub average_tau: f64,
+    /// Deploy the mirror-symmetric part of the policy under the task's mirror symmetry
+    /// ([`Task::mirror`], [`Sac::deployed_dist`]): the deployed action at a mirrored state (and
+    /// context) is the mirror of its action there. Training acts and learns as without it (not in
+    /// SAC or the paper: the policy learnt in non-symmetric candidates has a bias at the symmetric
+    /// state that drives the real InvertedPendulum's cart to the rail). Off by default.
+    pub mirror_policy: bool,
 }
 
 impl Default for SacConfig {
@@ -68,6 +75,7 @@ impl Default for SacConfig {
             autotune: true,
             alpha: 0.2,
             average_tau: 0.0,
+            mirror_policy: false,
         }
     }
 }
@@ -111,6 +119,16 @@ pub struct Sac {
     /// `actor.*` / `encoder.*`, and each one's live variable.
     average_vs: nn::VarStore,
     average: Vec<(Tensor, Tensor)>,
+    /// `sac.mirror_policy`'s sign rows, set by [`Sac::with_mirror`].
+    mirror: Option<MirrorSigns>,
+}
+
+/// A [`Mirror`]'s signs as rows that multiply observations [1, o], actions [1, a] and context
+/// windows of transition features (s, a, s' − s) [1, 1, 2o + a].
+struct MirrorSigns {
+    obs: Tensor,
+    act: Tensor,
+    features: Tensor,
 }
 
 impl Sac {
@@ -166,7 +184,24 @@ impl Sac {
             target_clip: None,
             average_vs,
             average,
+            mirror: None,
         })
+    }
+
+    /// With `sac.mirror_policy`, makes the deployed policy symmetric under `task`'s
+    /// [`Task::mirror`] ([`Sac::deployed_dist`]); without it, returns the policy unchanged.
+    pub fn with_mirror(mut self, task: Task) -> Result<Sac> {
+        if !self.cfg.mirror_policy {
+            return Ok(self);
+        }
+        let Some(Mirror { obs, act }) = task.mirror() else {
+            bail!("key `sac.mirror_policy`: task {task} has no mirror symmetry (Task::mirror: inverted-pendulum and acrobot have one); set it to false");
+        };
+        let device = self.actor_vs.device();
+        let row = |v: &[f64]| Tensor::from_slice(v).to_kind(Kind::Float).to_device(device).unsqueeze(0);
+        let features: Vec<f64> = obs.iter().chain(&act).chain(&obs).copied().collect();
+        self.mirror = Some(MirrorSigns { obs: row(&obs), act: row(&act), features: row(&features).unsqueeze(0) });
+        Ok(self)
     }
 
     /// Runs `f` on the deployed policy: with `average_tau` > 0 the averaged weights stand in for
@@ -246,17 +281,36 @@ impl Sac {
         }
     }
 
-    /// Actions for a batch of observations (and their windows for the context variant), no grad.
+    /// Actions for a batch of observations (and their windows for the context variant), no grad:
+    /// the deployed policy's deterministic action ([`Sac::deployed_dist`]) or a sample of the
+    /// policy that trains.
     pub fn act(&self, obs: &Tensor, window: Option<(&Tensor, &Tensor)>, deterministic: bool) -> Tensor {
         tch::no_grad(|| {
-            let z = self.context(window);
-            let x = Self::input(obs, z.as_ref());
             if deterministic {
-                self.actor.act_deterministic(&x)
+                self.actor.squash(&self.deployed_dist(obs, window).0)
             } else {
-                self.actor.sample(&x).action
+                let z = self.context(window);
+                self.actor.sample(&Self::input(obs, z.as_ref())).action
             }
         })
+    }
+
+    /// The deployed policy's pre-tanh Gaussian (mean, log-std) at `obs` with its `window`: the
+    /// actor's, or with `sac.mirror_policy` (mirror M = (M_s, M_a)) its symmetric part
+    /// μ = ½[μ(s, c) + M_a μ(M_s s, M c)], log σ = ½[log σ(s, c) + log σ(M_s s, M c)], so that the
+    /// action at the mirrored state and context is exactly M_a times the action at (s, c). Both
+    /// halves go through the networks as one batch.
+    pub fn deployed_dist(&self, obs: &Tensor, window: Option<(&Tensor, &Tensor)>) -> (Tensor, Tensor) {
+        let dist = |obs: &Tensor, window: Option<(&Tensor, &Tensor)>| self.actor.dist(&Self::input(obs, self.context(window).as_ref()));
+        let Some(m) = &self.mirror else {
+            return dist(obs, window);
+        };
+        let both = Tensor::cat(&[obs.shallow_clone(), obs * &m.obs], 0);
+        let windows = window.map(|(w, v)| (Tensor::cat(&[w.shallow_clone(), w * &m.features], 0), Tensor::cat(&[v, v], 0)));
+        let (mean, log_std) = dist(&both, windows.as_ref().map(|(w, v)| (w, v)));
+        // `chunk`, not a narrow by the batch size, which a trace would freeze.
+        let (mean, log_std) = (mean.chunk(2, 0), log_std.chunk(2, 0));
+        ((&mean[0] + &mean[1] * &m.act) * 0.5, (&log_std[0] + &log_std[1]) * 0.5)
     }
 
     /// One SAC update on a minibatch from `buffer`.
@@ -392,7 +446,7 @@ pub fn train_online_with(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir, obser
     let mut eval_env = GymEnv::for_task(task, spec.param)?;
     let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
     let bound = task.action_bound();
-    let mut sac = Sac::new(o, a, bound, cfg, None, spec.device)?;
+    let mut sac = Sac::new(o, a, bound, cfg, None, spec.device)?.with_mirror(task)?;
     let mut buffer = ReplayBuffer::new(cfg.buffer_size.min(spec.total_steps), o, a, spec.device);
     let mut rng = StdRng::seed_from_u64(spec.seed ^ 0x5AC);
     let mut metrics = run.metrics()?;
@@ -647,5 +701,56 @@ mod tests {
         let act = sac.act(&o.narrow(0, 0, 64), None, true);
         let mean = f64::try_from(act.mean(Kind::Float)).unwrap();
         assert!(mean < -0.7, "deterministic action {mean}");
+    }
+
+    /// `sac.mirror_policy`: the deployed policy is ½[μ(s, c) + M_a μ(M_s s, M c)] (log-std the
+    /// mean of both) of the policy that trains, so its action at the mirrored observation and
+    /// window is exactly the mirrored action, with and without a context encoder; sampling is the
+    /// unmirrored policy's; a task without a mirror refuses the key.
+    #[test]
+    fn the_mirrored_policy_acts_symmetrically() {
+        let enc = EncoderConfig { kind: EncoderKind::Transformer, context_len: 4, z_dim: 4, d_model: 16, heads: 2, layers: 1, gru_hidden: 8, standardize_inputs: false };
+        for task in [Task::InvertedPendulum, Task::Acrobot] {
+            for encoder in [Some(&enc), None] {
+                let (o, a) = (task.obs_dim() as i64, task.act_dim() as i64);
+                let cfg = SacConfig { hidden: vec![16, 16], mirror_policy: true, ..Default::default() };
+                let build = |cfg: &SacConfig| {
+                    tch::manual_seed(5);
+                    Sac::new(o, a, task.action_bound(), cfg, encoder, Device::Cpu).unwrap().with_mirror(task).unwrap()
+                };
+                let (sac, plain) = (build(&cfg), build(&SacConfig { mirror_policy: false, ..cfg.clone() }));
+                let m = task.mirror().unwrap();
+                let row = |v: &[f64]| Tensor::from_slice(v).to_kind(Kind::Float).unsqueeze(0);
+                let features: Vec<f64> = m.obs.iter().chain(&m.act).chain(&m.obs).copied().collect();
+                let (mo, ma, mf) = (row(&m.obs), row(&m.act), row(&features));
+                let obs = Tensor::randn([16, o], (Kind::Float, Device::Cpu));
+                let window = Tensor::randn([16, 4, 2 * o + a], (Kind::Float, Device::Cpu));
+                let valid = Tensor::rand([16, 4], (Kind::Float, Device::Cpu)).gt(0.3);
+                let window_m = &window * &mf;
+                let (win, win_m) = match encoder {
+                    Some(_) => (Some((&window, &valid)), Some((&window_m, &valid))),
+                    None => (None, None),
+                };
+                let act = sac.act(&obs, win, true);
+                let act_m = sac.act(&(&obs * &mo), win_m, true);
+                assert!(act_m.allclose(&(&act * &ma), 1e-5, 1e-6, false), "{task}: not mirror-symmetric");
+                let (_, log_std) = sac.deployed_dist(&obs, win);
+                assert!(sac.deployed_dist(&(&obs * &mo), win_m).1.allclose(&log_std, 1e-5, 1e-6, false), "{task}: log-std not even");
+                // By hand from the unmirrored policy, which is not symmetric itself.
+                let (mean, _) = tch::no_grad(|| plain.deployed_dist(&obs, win));
+                let (mean_m, _) = tch::no_grad(|| plain.deployed_dist(&(&obs * &mo), win_m));
+                let by_hand = plain.actor.squash(&((&mean + &mean_m * &ma) * 0.5));
+                assert!(act.allclose(&by_hand, 1e-5, 1e-6, false), "{task}: deployed mean");
+                let plain_act = plain.act(&obs, win, true);
+                assert!(!plain.act(&(&obs * &mo), win_m, true).allclose(&(&plain_act * &ma), 1e-3, 1e-3, false), "{task}: the plain policy is symmetric already");
+                tch::manual_seed(9);
+                let sampled = sac.act(&obs, win, false);
+                tch::manual_seed(9);
+                assert!(sampled.allclose(&plain.act(&obs, win, false), 0.0, 0.0, false), "{task}: sampling changed");
+            }
+        }
+        let cfg = SacConfig { hidden: vec![8], mirror_policy: true, ..Default::default() };
+        let err = Sac::new(2, 1, 1.0, &cfg, None, Device::Cpu).unwrap().with_mirror(Task::MountainCar).err().expect("no mirror for mountain car").to_string();
+        assert!(err.contains("sac.mirror_policy") && err.contains("mountain-car"), "{err}");
     }
 }
