@@ -1,16 +1,19 @@
-"""runs.csv of this folder: every setting's recorded evaluation (the runs' own rows in
-results/policy_task_starts/ and results/ip_failure_modes/), the same runs deployed with
-sac.mirror_policy (eval_mirrored.sh's folder OUT/NAME/mirror/sS/eval_gP.json) and, for
-InvertedPendulum, the random policy on the same episodes (results/policy_task_starts/ip_runs.csv).
+"""runs.csv of this folder. Variant `plain`: a setting's runs deployed without sac.mirror_policy
+(for finished runs their recorded evaluation, the rows in results/policy_task_starts/ and
+results/ip_failure_modes/), `mirror_policy`: the same runs deployed with it (eval_mirrored.sh's
+folder OUT/NAME/mirror/sS/eval_gP.json), `random`: the random policy on the same episodes
+(results/policy_task_starts/ip_runs.csv for seeds 0-9). The fresh runs of
+configs/inverted_pendulum_symmetric.toml (FRESH/VARIANT/{eval,plain,random}_sS_gG.json, written by
+fresh_runs.sh) give all three.
 
-    python3 collect.py OUT BINARY > runs.csv
+    python3 collect.py OUT FRESH BINARY > runs.csv
 """
 import csv
 import json
 import os
 import sys
 
-OUT, BINARY = sys.argv[1], sys.argv[2]
+OUT, FRESH, BINARY = sys.argv[1], sys.argv[2], sys.argv[3]
 R = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 IP = "inverted-pendulum, kinematic + mirror (configs/inverted_pendulum_kinematic.toml)"
 # name in OUT -> (setting shown, csv with the recorded rows, its variant)
@@ -33,7 +36,7 @@ for name, (setting, path, variant) in SETS.items():
     recorded = [r for r in csv.DictReader(open(f"{R}/{path}")) if r["variant"] == variant and r.get("setting", IP) == IP]
     seeds = sorted({int(r["seed"]) for r in recorded})
     for r in recorded:
-        w.writerow([setting, "recorded", r["seed"], r.get("param", r.get("dt")), r["return"], r["eval_seed"], r.get("binary", "28e0659"), machine])
+        w.writerow([setting, "plain", r["seed"], r.get("param", r.get("dt")), r["return"], r["eval_seed"], r.get("binary", "28e0659"), machine])
     for s in seeds:
         d = f"{OUT}/{name}/mirror/s{s}"
         for f in sorted(os.listdir(d)):
@@ -45,3 +48,21 @@ for name, (setting, path, variant) in SETS.items():
         for r in random_rows:
             if int(r["seed"]) in seeds:
                 w.writerow([setting, "random", r["seed"], r["param"], r["return"], r["eval_seed"], r["binary"], r["machine"]])
+
+FRESH_SETS = {
+    "h20": "IP configs/inverted_pendulum_symmetric.toml, fresh seeds",
+    "h50": "IP configs/inverted_pendulum_symmetric.toml + H 50, fresh seeds",
+}
+for variant, setting in FRESH_SETS.items():
+    d = f"{FRESH}/{variant}"
+    if not os.path.isdir(d):
+        continue
+    for f in sorted(os.listdir(d)):
+        kind, _, rest = f.partition("_s")
+        if not f.endswith(".json") or kind not in ("eval", "plain", "random"):
+            continue
+        e = json.load(open(f"{d}/{f}"))
+        s = e["seed"] - 20000
+        assert e["result"]["episodes"] == 10, f
+        name = {"eval": "mirror_policy", "plain": "plain", "random": "random"}[kind]
+        w.writerow([setting, name, s, f"{e['param']:g}", round(e["result"]["mean"], 1), e["seed"], BINARY, machine])
