@@ -47,14 +47,19 @@ class RedmPolicy:
         self.valid = np.zeros(self.k, dtype=np.float32)
         self.last = None
 
-    def act(self, obs):
-        """Deterministic action for `obs`; the previous (obs, action, obs) enters the window."""
+    def observe(self, obs):
+        """`obs` as float32 after the previous step's transition (s, a, obs - s) enters the window."""
         obs = np.asarray(obs, dtype=np.float32).reshape(-1)
         if self.last is not None:
             s, a = self.last
             feat = np.concatenate([s, a, obs - s])
             self.window = np.concatenate([self.window[1:], feat[None]], 0)
             self.valid = np.concatenate([self.valid[1:], [1.0]]).astype(np.float32)
+        return obs
+
+    def act(self, obs):
+        """Deterministic action for `obs`; the previous (obs, action, obs) enters the window."""
+        obs = self.observe(obs)
         with torch.no_grad():
             out = self.module(torch.from_numpy(obs[None]), torch.from_numpy(self.window[None]), torch.from_numpy(self.valid[None]))
         action = out[0, : self.act_dim].numpy()

@@ -24,12 +24,7 @@ class Sym(RedmPolicy):
         self.mo = np.array(mo, np.float32); self.ma = np.array(ma, np.float32)
         self.mw = np.concatenate([self.mo, self.ma, self.mo])
     def act(self, obs):
-        obs = np.asarray(obs, dtype=np.float32).reshape(-1)
-        if self.last is not None:
-            s, a = self.last
-            feat = np.concatenate([s, a, obs - s])
-            self.window = np.concatenate([self.window[1:], feat[None]], 0)
-            self.valid = np.concatenate([self.valid[1:], [1.0]]).astype(np.float32)
+        obs = self.observe(obs)
         with torch.no_grad():
             o = torch.from_numpy(np.stack([obs, obs * self.mo]))
             w = torch.from_numpy(np.stack([self.window, self.window * self.mw]))
