@@ -89,7 +89,7 @@ fn write_spec(sac: &Sac, task: Task, dir: &Path) -> Result<()> {
             "action": [0, a], "mean": [a, 2 * a], "log_std": [2 * a, 3 * a]},
             "meaning": "columns [0, a): deterministic action bound * tanh(mean) in the env's bounds; [a, 2a): mean and [2a, 3a): log-std of the pre-tanh Gaussian"},
         "context_len": sac.context_len,
-        "mirror": sac.cfg.mirror_policy.then(|| task.mirror()).flatten(),
+        "mirror": sac.mirror(),
         "action_bound": task.action_bound(),
         "weights": WEIGHTS_FILE,
         "architecture": {

@@ -142,7 +142,7 @@ impl TanhGaussianActor {
         let std = log_std.exp();
         let u = &mean + &std * mean.randn_like();
         let log_prob = self.log_prob_pre_tanh(&u, &mean, &log_std);
-        ActorSample { action: u.tanh() * self.bound, log_prob, mean_action: mean.tanh() * self.bound }
+        ActorSample { action: self.squash(&u), log_prob, mean_action: self.squash(&mean) }
     }
 
     /// The action of a pre-tanh value (the deterministic action of a mean): bound · tanh(u).

@@ -89,6 +89,13 @@ pub struct Mirror {
     pub act: Vec<f64>,
 }
 
+impl Mirror {
+    /// The signs of a context window's transition features (s, a, s' − s): obs, act, obs.
+    pub fn features(&self) -> Vec<f64> {
+        self.obs.iter().chain(&self.act).chain(&self.obs).copied().collect()
+    }
+}
+
 impl Task {
     pub const ALL: [Task; 6] = [
         Task::InvertedPendulum,

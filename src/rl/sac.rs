@@ -119,13 +119,14 @@ pub struct Sac {
     /// `actor.*` / `encoder.*`, and each one's live variable.
     average_vs: nn::VarStore,
     average: Vec<(Tensor, Tensor)>,
-    /// `sac.mirror_policy`'s sign rows, set by [`Sac::with_mirror`].
+    /// `sac.mirror_policy`'s mirror and its sign rows, set by [`Sac::with_mirror`].
     mirror: Option<MirrorSigns>,
 }
 
-/// A [`Mirror`]'s signs as rows that multiply observations [1, o], actions [1, a] and context
-/// windows of transition features (s, a, s' − s) [1, 1, 2o + a].
+/// A [`Mirror`] with its signs as rows that multiply observations [1, o], actions [1, a] and
+/// context windows of transition features (s, a, s' − s) [1, 1, 2o + a].
 struct MirrorSigns {
+    mirror: Mirror,
     obs: Tensor,
     act: Tensor,
     features: Tensor,
@@ -194,14 +195,19 @@ impl Sac {
         if !self.cfg.mirror_policy {
             return Ok(self);
         }
-        let Some(Mirror { obs, act }) = task.mirror() else {
+        let Some(mirror) = task.mirror() else {
             bail!("key `sac.mirror_policy`: task {task} has no mirror symmetry (Task::mirror: inverted-pendulum and acrobot have one); set it to false");
         };
         let device = self.actor_vs.device();
         let row = |v: &[f64]| Tensor::from_slice(v).to_kind(Kind::Float).to_device(device).unsqueeze(0);
-        let features: Vec<f64> = obs.iter().chain(&act).chain(&obs).copied().collect();
-        self.mirror = Some(MirrorSigns { obs: row(&obs), act: row(&act), features: row(&features).unsqueeze(0) });
+        let (obs, act, features) = (row(&mirror.obs), row(&mirror.act), row(&mirror.features()).unsqueeze(0));
+        self.mirror = Some(MirrorSigns { mirror, obs, act, features });
         Ok(self)
+    }
+
+    /// The mirror the deployed policy is symmetric under (None: the policy as trained).
+    pub fn mirror(&self) -> Option<&Mirror> {
+        self.mirror.as_ref().map(|m| &m.mirror)
     }
 
     /// Runs `f` on the deployed policy: with `average_tau` > 0 the averaged weights stand in for
@@ -721,8 +727,9 @@ mod tests {
                 let (sac, plain) = (build(&cfg), build(&SacConfig { mirror_policy: false, ..cfg.clone() }));
                 let m = task.mirror().unwrap();
                 let row = |v: &[f64]| Tensor::from_slice(v).to_kind(Kind::Float).unsqueeze(0);
-                let features: Vec<f64> = m.obs.iter().chain(&m.act).chain(&m.obs).copied().collect();
-                let (mo, ma, mf) = (row(&m.obs), row(&m.act), row(&features));
+                assert_eq!(sac.mirror(), Some(&m));
+                assert_eq!(plain.mirror(), None);
+                let (mo, ma, mf) = (row(&m.obs), row(&m.act), row(&m.features()));
                 let obs = Tensor::randn([16, o], (Kind::Float, Device::Cpu));
                 let window = Tensor::randn([16, 4, 2 * o + a], (Kind::Float, Device::Cpu));
                 let valid = Tensor::rand([16, 4], (Kind::Float, Device::Cpu)).gt(0.3);
