@@ -6,7 +6,8 @@
 #   eval_mirrored.sh TASK NAME 'RUNS/runs_s{S}/TASK/*/*/' SEEDS MODE [BIN]
 #
 # TASK inverted-pendulum (gravities 0.5-1.5) or acrobot (dt 0.15-0.4); MODE mirror or plain (the
-# copy as it is, to check that the binary replays the recorded evaluations). Writes
+# copy without the key, i.e. the policy as trained: it replays the recorded evaluations of runs
+# made before the option). Writes
 # OUT/NAME/MODE/sS/eval_gP.json (OUT=${OUT:-/tmp/mirror_policy}), 10 episodes per parameter, seed
 # 20000 + S, one thread: the evaluation of results/policy_task_starts/ and results/ip_failure_modes/.
 set -u
@@ -25,7 +26,7 @@ for S in ${SEEDS//,/ }; do
   if [ $MODE = mirror ]; then
     sed -e '/^mirror_policy = /d' -e 's/^average_tau = \(.*\)$/average_tau = \1\nmirror_policy = true/' $RUN/config.toml > $C/config.toml
   else
-    cp $RUN/config.toml $C/config.toml
+    sed '/^mirror_policy = /d' $RUN/config.toml > $C/config.toml
   fi
   for P in $PARAMS; do
     $BIN eval --policy $C --task $TASK --param $P --episodes 10 --seed $((20000+S)) --threads 1 --quiet --out $C/eval_g$P.json > $C/eval_g$P.log 2>&1
