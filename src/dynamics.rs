@@ -8,7 +8,7 @@
 use crate::nn::EnsembleLinear;
 use crate::optim::{Adam, AdamConfig};
 use crate::rl::ppo::GaussianPolicy;
-use crate::tasks::{GradientTerm, Link};
+use crate::tasks::{GradientTerm, Link, Mirror};
 use anyhow::{bail, Context, Result};
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -313,16 +313,32 @@ impl GaussianEnsemble {
         });
     }
 
-    /// A copy in which every member sees the action negated, T'(s, a) = T(s, −a): the action
-    /// rows of the first layer and the action part of the input scaler's mean change sign.
-    pub fn mirrored_actions(&self) -> Result<GaussianEnsemble> {
-        let m = self.select(&(0..self.members).collect::<Vec<_>>())?;
-        let (o, a) = (self.obs_dim, self.act_dim);
+    /// A copy in which every member is reflected by `m`, T'(s'|s, a) = M_s T(M_s s' | M_s s, M_a a)
+    /// (the mean Δs in M_s ⊙ Δs, the variance kept): the input rows of the first layer and the
+    /// input scaler's mean take the signs of (M_s, M_a), the mean Δs columns of the output layer
+    /// those of M_s. The fixed parts (kinematic prior, restoring field) are kept: they commute
+    /// with a mirror of the task they come from (tested for both tasks that have one).
+    /// [`Mirror::negated_actions`] gives T(s, −a).
+    pub fn reflected(&self, m: &Mirror) -> Result<GaussianEnsemble> {
+        let (o, a) = (self.obs_dim as usize, self.act_dim as usize);
+        if m.obs.len() != o || m.act.len() != a {
+            bail!("a mirror of {} observation and {} action signs cannot reflect a model of dims {o} and {a}", m.obs.len(), m.act.len());
+        }
+        let mut twin = self.select(&(0..self.members).collect::<Vec<_>>())?;
+        let device = self.vs.device();
+        let signs = |v: Vec<f64>| Tensor::from_slice(&v.iter().map(|&x| x as f32).collect::<Vec<_>>()).to_device(device);
+        let input = signs(m.obs.iter().chain(&m.act).copied().collect());
+        // [Δs | r] mean columns then the same for the log-variance: only the mean Δs turns.
+        let out = o + self.predict_reward as usize;
+        let output = signs(m.obs.iter().copied().chain(std::iter::repeat(1.0).take(out + out - o)).collect());
+        let last = twin.layers.len() - 1;
         tch::no_grad(|| {
-            let _ = m.layers[0].weight.narrow(1, o, a).g_mul_scalar_(-1.0);
-            let _ = m.scaler_mu.narrow(-1, o, a).g_mul_scalar_(-1.0);
+            let _ = twin.layers[0].weight.g_mul_(&input.view([1, -1, 1]));
+            let _ = twin.scaler_mu.g_mul_(&input);
+            let _ = twin.layers[last].weight.g_mul_(&output);
+            let _ = twin.layers[last].bias.g_mul_(&output);
         });
-        Ok(m)
+        Ok(twin)
     }
 
     /// Adds the fixed kinematic part of each [`Link`] ([`crate::tasks::Task::kinematics`]) to
@@ -880,23 +896,35 @@ mod tests {
         assert!(m.set_restoring_field(&Task::Acrobot.height_gradient().unwrap(), &links[..1], k).is_err());
     }
 
-    /// The mirrored copy predicts at (s, a) what the original predicts at (s, −a), also with a
-    /// non-zero scaler mean and a kinematic prior, and leaves the original alone.
+    /// A reflected model answers (s, a) with M_s times what the model answers at (M_s s, M_a a),
+    /// the same variance: for mixed signs without fixed parts, and for negated actions with a
+    /// kinematic prior (which a mirror keeping the observation leaves alone); a mirror of other
+    /// dims is refused; the original is left alone.
     #[test]
-    fn mirrored_actions_negate_the_action() {
+    fn reflected_models_are_the_mirror_image() {
         let cfg = small_cfg();
         let mut m = GaussianEnsemble::new(3, 2, &cfg, Device::Cpu).unwrap();
         m.set_scaler(&Tensor::from_slice(&[0.1f32, -0.2, 0.3, 0.5, -0.7]), &Tensor::from_slice(&[1.0f32, 2.0, 0.5, 1.5, 3.0]));
-        m.set_kinematic_prior(&[Link::Linear { pos: 0, vel: 2, dt: 0.05 }], false);
         let (s, a) = (Tensor::randn([7, 3], (Kind::Float, Device::Cpu)), Tensor::randn([7, 2], (Kind::Float, Device::Cpu)));
-        let before = m.forward(&s, &a);
-        let twin = m.mirrored_actions().unwrap();
-        let (mean, logvar) = twin.forward(&s, &a);
-        let (want_mean, want_logvar) = m.forward(&s, &(-&a));
-        assert!(bool::try_from(mean.allclose(&want_mean, 1e-5, 1e-5, false)).unwrap());
-        assert!(bool::try_from(logvar.allclose(&want_logvar, 1e-5, 1e-5, false)).unwrap());
-        assert!(!bool::try_from(mean.allclose(&before.0, 1e-3, 1e-3, false)).unwrap(), "the action must matter");
-        assert!(bool::try_from(m.forward(&s, &a).0.allclose(&before.0, 0.0, 0.0, false)).unwrap());
+        let mixed = Mirror { obs: vec![-1.0, 1.0, -1.0], act: vec![1.0, -1.0] };
+        let negated = Mirror { obs: vec![1.0; 3], act: vec![-1.0; 2] };
+        let row = |v: &[f64]| Tensor::from_slice(&v.iter().map(|&x| x as f32).collect::<Vec<_>>());
+        for (mirror, prior) in [(&mixed, false), (&negated, true)] {
+            if prior {
+                m.set_kinematic_prior(&[Link::Linear { pos: 0, vel: 2, dt: 0.05 }], false);
+            }
+            let (ms, ma) = (row(&mirror.obs), row(&mirror.act));
+            let before = m.forward(&s, &a).0;
+            let (mean, logvar) = m.reflected(mirror).unwrap().forward(&s, &a);
+            assert!(bool::try_from(m.forward(&s, &a).0.allclose(&before, 0.0, 0.0, false)).unwrap(), "the original is left alone");
+            let (want_mean, want_logvar) = m.forward(&(&s * &ms), &(&a * &ma));
+            // [Δs | r]: Δs reflected, the reward as it is.
+            let want_mean = want_mean * Tensor::cat(&[ms.shallow_clone(), Tensor::ones([1], (Kind::Float, Device::Cpu))], 0);
+            assert!(bool::try_from(mean.allclose(&want_mean, 1e-5, 1e-5, false)).unwrap());
+            assert!(bool::try_from(logvar.allclose(&want_logvar, 1e-5, 1e-5, false)).unwrap());
+            assert!(!bool::try_from(mean.allclose(&before, 1e-3, 1e-3, false)).unwrap(), "the reflection must matter");
+        }
+        assert!(m.reflected(&Mirror { obs: vec![1.0; 4], act: vec![1.0; 2] }).is_err());
     }
 
     fn small_cfg() -> DynamicsConfig {

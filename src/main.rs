@@ -518,7 +518,7 @@ fn real_main(cli: Cli) -> Result<()> {
             let mut sac = if scratch { redm::rehearsal::new_policy(&config, device)? } else { redm::rehearsal::load_policy(&config, &rehearsed, device)? };
             let models = if config.finetune.model_rollouts_per_episode > 0 {
                 let set = redm::rehearsal::load_candidates(&rehearsed, &config, redm::rehearsal::CandidateSet::Generated, device)?;
-                Some(redm::rehearsal::rehearsal_set(&set, &config.redm)?)
+                Some(redm::rehearsal::rehearsal_set(&set, config.run.task, &config.redm)?)
             } else {
                 None
             };

@@ -30,7 +30,7 @@ use crate::rl::buffer::ReplayBuffer;
 use crate::rl::ppo::{self, GaussianPolicy, PpoBatch, PpoConfig, ReturnNormalizer};
 use crate::rl::sac::Sac;
 use crate::run::{MetricsWriter, RunDir};
-use crate::tasks::Task;
+use crate::tasks::{Mirror, Task};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -219,10 +219,17 @@ pub struct RedmConfig {
     /// candidate that scores the policies (`selection_candidates = "random-fails"`).
     pub open_loop_max_success: f64,
     /// Beyond the paper: the policy rehearses in every candidate and in its action-mirrored twin
-    /// T(s, −a) ([`GaussianEnsemble::mirrored_actions`]). Task knowledge does not fix the sign of
-    /// the actuation; a set whose candidates mostly push the wrong way teaches a blind first push
-    /// that fails for real, while a mirrored set leaves the sign to be read from the context.
+    /// T(s, −a) ([`GaussianEnsemble::reflected`] by [`Mirror::negated_actions`]). Task knowledge
+    /// does not fix the sign of the actuation; a set whose candidates mostly push the wrong way
+    /// teaches a blind first push that fails for real, while a mirrored set leaves the sign to be
+    /// read from the context.
     pub mirror_actions: bool,
+    /// Beyond the paper: the policy also rehearses in every candidate reflected by the task's
+    /// mirror symmetry ([`Task::mirror`]), M T(M s, M a), so the set, like the real dynamics, is
+    /// symmetric, and a policy that trains in it has no side to prefer (a generated candidate
+    /// drifts one way; its twin the other). With `mirror_actions` too, the set holds each
+    /// candidate under both reflections and their composition (4x the candidates).
+    pub mirror_states: bool,
     /// What a candidate's inputs are standardised by: `bounds` (midpoint and half-range of the
     /// state bounds) or `rehearsal` (mean and std of the rehearsal initial states, the scale
     /// states take in rollouts; much smaller than loose velocity bounds).
@@ -305,6 +312,7 @@ impl Default for RedmConfig {
             open_loop_steps: 0,
             open_loop_max_success: 0.1,
             mirror_actions: false,
+            mirror_states: false,
             model_input_scale: InputScale::Bounds,
             init_scale: vec![1.0],
             generation_rollouts: 64,
@@ -385,6 +393,9 @@ impl RedmConfig {
         }
         if field && !self.kinematic_prior {
             bail!("key `redm.restoring_stiffness`: the field's step is the kinematic prior's dt; set `redm.kinematic_prior = true` too");
+        }
+        if self.mirror_states && task.mirror().is_none() {
+            bail!("key `redm.mirror_states`: task {task} has no mirror symmetry (Task::mirror: inverted-pendulum and acrobot have one); set it to false");
         }
         Ok(())
     }
@@ -1355,7 +1366,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
         let (model, gen) = generate_candidate(task, cfg, &sac, None, device)?;
         models.push(model);
         random_models.push(new_candidate(task, cfg, device)?);
-        let stacked = rehearsal_set(&models, cfg)?;
+        let stacked = rehearsal_set(&models, task, cfg)?;
         let pol = optimize_policy(task, cfg, &mut sac, &mut buffer, &stacked, device)?;
         crate::rl::ensure_finite("critic_loss", pol.critic_loss, &format!("iteration {}", k + 1))?;
         let mut rec = record! {
@@ -1372,7 +1383,7 @@ pub fn train(config: &Config, run: RunDir, resume: bool, device: Device) -> Resu
                 let mut actor = ContextActor::new(sac, task, device);
                 Ok((evaluate(env, &mut actor, config.eval.episodes, config.run.seed + 10_000)?, actor.transitions))
             })?;
-            let random_stack = rehearsal_set(&random_models, cfg)?;
+            let random_stack = rehearsal_set(&random_models, task, cfg)?;
             rec.insert("real_return_mean".into(), res.mean.into());
             rec.insert("real_return_std".into(), res.std.into());
             rec.insert("min_model_error".into(), minimal_model_error(&stacked, &transitions, task, device).into());
@@ -1408,10 +1419,33 @@ fn plot_curves(dir: &Path) {
 }
 
 /// The set the policy rehearses in (and is scored and fine-tuned in): the candidates stacked,
-/// with `redm.mirror_actions` followed by their action-mirrored twins.
-pub fn rehearsal_set(models: &[GaussianEnsemble], cfg: &RedmConfig) -> Result<GaussianEnsemble> {
-    let twins = if cfg.mirror_actions { models.iter().map(GaussianEnsemble::mirrored_actions).collect::<Result<Vec<_>>>()? } else { vec![] };
+/// followed by their twins under each reflection of [`twin_mirrors`], one block per reflection.
+pub fn rehearsal_set(models: &[GaussianEnsemble], task: Task, cfg: &RedmConfig) -> Result<GaussianEnsemble> {
+    let mut twins = vec![];
+    for m in twin_mirrors(task, cfg)? {
+        for model in models {
+            twins.push(model.reflected(&m)?);
+        }
+    }
     GaussianEnsemble::stack(&models.iter().chain(&twins).collect::<Vec<_>>())
+}
+
+/// The reflections besides the identity that the rehearsal set holds every candidate under:
+/// a ↦ −a (`redm.mirror_actions`), the task's mirror (`redm.mirror_states`), and with both their
+/// composition, so that the set is closed under each.
+fn twin_mirrors(task: Task, cfg: &RedmConfig) -> Result<Vec<Mirror>> {
+    let actions = Mirror::negated_actions(task);
+    let states = match (cfg.mirror_states, task.mirror()) {
+        (false, _) => None,
+        (true, Some(m)) => Some(m),
+        (true, None) => bail!("key `redm.mirror_states`: task {task} has no mirror symmetry"),
+    };
+    Ok(match (cfg.mirror_actions, states) {
+        (false, None) => vec![],
+        (true, None) => vec![actions],
+        (false, Some(m)) => vec![m],
+        (true, Some(m)) => vec![actions.clone(), m.clone(), actions.then(&m)],
+    })
 }
 
 /// Copies the checkpoint's policy (in `ck`) to `snap` atomically: a kill leaves no partial file.
@@ -1443,7 +1477,7 @@ fn selection_starts(task: Task, cfg: &RedmConfig, device: Device) -> Result<Tens
 /// `final_policy = best-in-candidates`, loads the best one into `sac` and the checkpoint.
 fn select_final_policy(config: &Config, sac: &mut Sac, models: &[GaussianEnsemble], run: &RunDir, metrics: &mut MetricsWriter, device: Device) -> Result<()> {
     let (task, cfg) = (config.run.task, &config.redm);
-    let set = rehearsal_set(models, cfg)?;
+    let set = rehearsal_set(models, task, cfg)?;
     tch::manual_seed(config.run.seed as i64 * 1_000_003 - 2);
     let starts = selection_starts(task, cfg, device)?;
     let set = match cfg.selection_candidates {
@@ -1807,21 +1841,48 @@ mod tests {
         assert!(bool::try_from(m.step_with_noise(&s, &a, &e).allclose(&want, 1e-6, 1e-6, false)).unwrap());
     }
 
-    /// With `mirror_actions` the rehearsal set is the candidates followed by their mirrored
-    /// twins (member i + n answers (s, a) as member i answers (s, −a)); without, the candidates.
+    /// The rehearsal set is the candidates followed by one block of twins per reflection
+    /// (`mirror_actions`: member i + n answers (s, a) as member i answers (s, −a);
+    /// `mirror_states`: as M_s times member i at (M_s s, M_a a); both: those and their
+    /// composition). With the candidates' fixed parts of configs/inverted_pendulum_symmetric.toml
+    /// and configs/acrobot_field.toml (kinematic prior, semi-implicit, restoring field, free
+    /// drift), which must commute with the task's mirror for the twin to be its image; a task
+    /// without a mirror refuses `mirror_states` by name.
     #[test]
-    fn rehearsal_set_appends_mirrored_twins() {
-        let task = Task::InvertedPendulum;
-        let cfg = RedmConfig { model_gain: vec![20.0], ..RedmConfig::default() };
-        let models: Vec<GaussianEnsemble> = (0..2).map(|_| new_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
-        assert_eq!(rehearsal_set(&models, &cfg).unwrap().members, 2);
-        let set = rehearsal_set(&models, &RedmConfig { mirror_actions: true, ..cfg.clone() }).unwrap();
-        assert_eq!(set.members, 4);
-        let (s, a) = (Tensor::randn([5, 4], (Kind::Float, Device::Cpu)) * 0.1, Tensor::rand([5, 1], (Kind::Float, Device::Cpu)) * 3.0);
-        let plain = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap();
-        let (here, _) = set.forward(&s, &a);
-        assert!(bool::try_from(here.narrow(0, 0, 2).allclose(&plain.forward(&s, &a).0, 1e-6, 1e-6, false)).unwrap());
-        assert!(bool::try_from(here.narrow(0, 2, 2).allclose(&plain.forward(&s, &(-&a)).0, 1e-5, 1e-5, false)).unwrap());
+    fn rehearsal_set_appends_reflected_twins() {
+        tch::manual_seed(0);
+        let ip = RedmConfig { model_gain: vec![10.0, 100.0], model_max_std: 0.1, kinematic_prior: true, kinematic_semi_implicit: true, ..RedmConfig::default() };
+        let acrobot = RedmConfig { model_gain: vec![5.0, 20.0], model_max_std: 0.1, model_free_drift: false, kinematic_prior: true, kinematic_dt_scale: vec![0.5, 2.5], kinematic_semi_implicit: true, restoring_stiffness: vec![0.2, 0.6], ..RedmConfig::default() };
+        let row = |v: &[f64]| Tensor::from_slice(&v.iter().map(|&x| x as f32).collect::<Vec<_>>());
+        for (task, cfg) in [(Task::InvertedPendulum, ip), (Task::Acrobot, acrobot)] {
+            let n = 3;
+            let models: Vec<GaussianEnsemble> = (0..n).map(|_| new_candidate(task, &cfg, Device::Cpu).unwrap()).collect();
+            let plain = GaussianEnsemble::stack(&models.iter().collect::<Vec<_>>()).unwrap();
+            let (o, d) = (task.obs_dim() as i64, task.act_dim() as i64);
+            let s = Tensor::randn([5, o], (Kind::Float, Device::Cpu)) * 0.3;
+            let a = Tensor::rand([5, d], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+            let mirror = task.mirror().unwrap();
+            let actions = Mirror::negated_actions(task);
+            for (actions_on, states_on, blocks) in [(false, false, vec![]), (true, false, vec![&actions]), (false, true, vec![&mirror]), (true, true, vec![&actions, &mirror, &actions.then(&mirror)])] {
+                let c = RedmConfig { mirror_actions: actions_on, mirror_states: states_on, ..cfg.clone() };
+                c.validate(task).unwrap();
+                let set = rehearsal_set(&models, task, &c).unwrap();
+                assert_eq!(set.members, n * (1 + blocks.len() as i64));
+                let (here, logvar) = set.forward(&s, &a);
+                let close = |x: &Tensor, y: &Tensor| bool::try_from(x.allclose(y, 1e-4, 1e-5, false)).unwrap();
+                assert!(close(&here.narrow(0, 0, n), &plain.forward(&s, &a).0));
+                for (b, m) in blocks.iter().enumerate() {
+                    let (ms, ma) = (row(&m.obs), row(&m.act));
+                    let (want, want_logvar) = plain.forward(&(&s * &ms), &(&a * &ma));
+                    let block = 1 + b as i64;
+                    assert!(close(&here.narrow(0, block * n, n), &(want * &ms)), "{task}, reflection {m:?}");
+                    assert!(close(&logvar.narrow(0, block * n, n), &want_logvar));
+                    assert!(!close(&here.narrow(0, block * n, n), &here.narrow(0, 0, n)), "{task}: the twin must differ");
+                }
+            }
+        }
+        let err = format!("{:#}", RedmConfig { mirror_states: true, ..RedmConfig::default() }.validate(Task::MountainCar).unwrap_err());
+        assert!(err.contains("redm.mirror_states"), "{err}");
     }
 
     /// The PPO batch of a rollout holds the candidate's own log-probabilities: before any update,

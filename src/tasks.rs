@@ -94,6 +94,17 @@ impl Mirror {
     pub fn features(&self) -> Vec<f64> {
         self.obs.iter().chain(&self.act).chain(&self.obs).copied().collect()
     }
+
+    /// The action negated, the observation kept: (s, a) ↦ (s, −a).
+    pub fn negated_actions(task: Task) -> Mirror {
+        Mirror { obs: vec![1.0; task.obs_dim()], act: vec![-1.0; task.act_dim()] }
+    }
+
+    /// Both reflections one after the other (the signs multiplied).
+    pub fn then(&self, other: &Mirror) -> Mirror {
+        let times = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).collect();
+        Mirror { obs: times(&self.obs, &other.obs), act: times(&self.act, &other.act) }
+    }
 }
 
 impl Task {
