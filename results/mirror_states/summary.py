@@ -1,0 +1,61 @@
+"""tables.md of this folder from runs.csv: per setting and deployment the mean return over seeds
+± its standard error per parameter, and the paired difference that redm.mirror_states makes
+(same seeds, same deployment, same episodes).
+
+    python3 summary.py runs.csv > tables.md
+"""
+import csv
+import math
+import sys
+from collections import defaultdict
+
+rows = list(csv.DictReader(open(sys.argv[1])))
+ret = defaultdict(dict)  # (setting, variant, param) -> seed -> return
+for r in rows:
+    ret[(r["setting"], r["variant"], float(r["param"]))][int(r["seed"])] = float(r["return"])
+
+
+def mse(xs):
+    m = sum(xs) / len(xs)
+    se = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1) / len(xs)) if len(xs) > 1 else float("nan")
+    return m, se
+
+
+PAIRS = [("IP configs/inverted_pendulum_symmetric.toml", "IP configs/inverted_pendulum_symmetric.toml + redm.mirror_states"),
+         ("Acrobot configs/acrobot_field.toml", "Acrobot configs/acrobot_field.toml + redm.mirror_states")]
+for base, new in PAIRS:
+    params = sorted({p for (s, v, p) in ret if s == new})
+    if not params:
+        continue
+    print(f"## {new}\n")
+    print("| deployment | setting | seeds | " + " | ".join(f"{p:g}" for p in params) + " |")
+    print("|---|---|---|" + "---|" * len(params))
+    for variant in ["mirror_policy", "plain", "random"]:
+        for setting in [base, new]:
+            cells, seeds = [], set()
+            for p in params:
+                d = ret.get((setting, variant, p), {})
+                if d:
+                    seeds |= set(d)
+                    m, se = mse(list(d.values()))
+                    cells.append(f"{m:.1f} ± {se:.1f}")
+                else:
+                    cells.append("")
+            if seeds:
+                print(f"| {variant} | {'+ mirror_states' if setting == new else 'without'} | {min(seeds)}–{max(seeds)} | " + " | ".join(cells) + " |")
+    print("\nPaired, + mirror_states − without (same seeds and episodes): mean ± SE, seeds higher / seeds.\n")
+    print("| deployment | " + " | ".join(f"{p:g}" for p in params) + " |")
+    print("|---|" + "---|" * len(params))
+    for variant in ["mirror_policy", "plain"]:
+        cells = []
+        for p in params:
+            a, b = ret.get((base, variant, p), {}), ret.get((new, variant, p), {})
+            common = sorted(set(a) & set(b))
+            if len(common) < 2:
+                cells.append("")
+                continue
+            m, se = mse([b[s] - a[s] for s in common])
+            cells.append(f"{m:+.1f} ± {se:.1f} ({sum(b[s] > a[s] for s in common)}/{len(common)})")
+        if any(cells):
+            print(f"| {variant} | " + " | ".join(cells) + " |")
+    print()
