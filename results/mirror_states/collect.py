@@ -6,8 +6,10 @@ without it; `random`: the random policy on the same episodes.
 
     python3 collect.py IP_EXPERIMENT_DIR IP_PLAIN_DIR ACRO_DIR ACRO_MIRROR_DIR BINARY > runs.csv
 
-IP_EXPERIMENT_DIR: the `redm experiment zero-data` directory (zero_data.csv, mirror deployment);
-IP_PLAIN_DIR: eval_mirrored.sh's OUT/NAME/plain; ACRO_DIR: acrobot_runs.sh's folder (plain);
+IP_EXPERIMENT_DIR: the `redm experiment zero-data` directory (zero_data.csv, mirror deployment),
+or an earlier runs.csv whose IP rows with the key are kept as they are (session 58's experiment
+directory was lost with its machine: `cp runs.csv /tmp/old.csv` and pass /tmp/old.csv and `-`);
+IP_PLAIN_DIR: eval_mirrored.sh's OUT/NAME/plain (`-`: none); ACRO_DIR: acrobot_runs.sh's folder (plain);
 ACRO_MIRROR_DIR: eval_mirrored.sh's OUT/NAME/mirror of those runs (may be missing).
 """
 import csv
@@ -28,10 +30,15 @@ w.writerow(["setting", "variant", "seed", "param", "return", "eval_seed", "binar
 for r in csv.DictReader(open(f"{HERE}/../mirror_policy/runs.csv")):
     if r["setting"] in BASE:
         w.writerow([BASE[r["setting"]], r["variant"], r["seed"], r["param"], r["return"], r["eval_seed"], r["binary"], r["machine"]])
-for r in csv.DictReader(open(f"{EXP}/zero_data.csv")):
-    seeds, returns = r["seeds"].split(";"), r["redm_per_seed"].split(";")
-    for s, ret in zip(seeds, returns):
-        w.writerow([IP_NEW, "mirror_policy", s, f"{float(r['param']):g}", ret, 20000 + int(s), BINARY, MACHINE])
+if os.path.isfile(EXP):
+    for r in csv.DictReader(open(EXP)):
+        if r["setting"] == IP_NEW:
+            w.writerow([r[k] for k in ["setting", "variant", "seed", "param", "return", "eval_seed", "binary", "machine"]])
+else:
+    for r in csv.DictReader(open(f"{EXP}/zero_data.csv")):
+        seeds, returns = r["seeds"].split(";"), r["redm_per_seed"].split(";")
+        for s, ret in zip(seeds, returns):
+            w.writerow([IP_NEW, "mirror_policy", s, f"{float(r['param']):g}", ret, 20000 + int(s), BINARY, MACHINE])
 
 
 def evals(setting, variant, folder, name):
