@@ -11,8 +11,11 @@ from collections import defaultdict
 
 rows = list(csv.DictReader(open(sys.argv[1])))
 ret = defaultdict(dict)  # (setting, variant, param) -> seed -> return
+machines = defaultdict(set)  # setting -> machines of its trained policies (random rows aside)
 for r in rows:
     ret[(r["setting"], r["variant"], float(r["param"]))][int(r["seed"])] = float(r["return"])
+    if r["variant"] != "random":
+        machines[r["setting"]].add(r["machine"])
 
 
 def mse(xs):
@@ -23,6 +26,9 @@ def mse(xs):
 
 PAIRS = [("IP configs/inverted_pendulum_symmetric.toml", "IP configs/inverted_pendulum_symmetric.toml + redm.mirror_states"),
          ("Acrobot configs/acrobot_field.toml", "Acrobot configs/acrobot_field.toml + redm.mirror_states")]
+# runs of the file without the key on the machine of the runs with it, where that is another one
+RERUN = {"Acrobot configs/acrobot_field.toml": "Acrobot configs/acrobot_field.toml (rerun on the Acrobot machine)"}
+LABEL = {0: "without", 1: "+ mirror_states", 2: "without, rerun on the new runs' machine"}
 for base, new in PAIRS:
     params = sorted({p for (s, v, p) in ret if s == new})
     if not params:
@@ -31,7 +37,7 @@ for base, new in PAIRS:
     print("| deployment | setting | seeds | " + " | ".join(f"{p:g}" for p in params) + " |")
     print("|---|---|---|" + "---|" * len(params))
     for variant in ["mirror_policy", "plain", "random"]:
-        for setting in [base, new]:
+        for i, setting in enumerate([base, new, RERUN.get(base)]):
             cells, seeds = [], set()
             for p in params:
                 d = ret.get((setting, variant, p), {})
@@ -42,8 +48,15 @@ for base, new in PAIRS:
                 else:
                     cells.append("")
             if seeds:
-                print(f"| {variant} | {'+ mirror_states' if setting == new else 'without'} | {min(seeds)}–{max(seeds)} | " + " | ".join(cells) + " |")
-    print("\nPaired, + mirror_states − without (same seeds and episodes): mean ± SE, seeds higher / seeds.\n")
+                print(f"| {variant} | {LABEL[i]} | {min(seeds)}–{max(seeds)} | " + " | ".join(cells) + " |")
+    for i, setting in enumerate([base, new, RERUN.get(base)]):
+        if machines.get(setting):
+            print(f"\n{LABEL[i]}: {', '.join(sorted(machines[setting]))}", end="")
+    print()
+    cross = machines[base] != machines[new]
+    print("\nPaired, + mirror_states − without (same seeds and episodes" + (", different machines, so the runs"
+          " differ from the first iteration on and the pairing shares only the seeds" if cross else "")
+          + "): mean ± SE, seeds higher / seeds.\n")
     print("| deployment | " + " | ".join(f"{p:g}" for p in params) + " |")
     print("|---|" + "---|" * len(params))
     for variant in ["mirror_policy", "plain"]:
