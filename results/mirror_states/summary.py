@@ -29,6 +29,9 @@ PAIRS = [("IP configs/inverted_pendulum_symmetric.toml", "IP configs/inverted_pe
 # runs of the file without the key on the machine of the runs with it, where that is another one
 RERUN = {"Acrobot configs/acrobot_field.toml": "Acrobot configs/acrobot_field.toml (rerun on the Acrobot machine)"}
 LABEL = {0: "without", 1: "+ mirror_states", 2: "without, rerun on the new runs' machine"}
+# Acrobot's random policy scores −500 on every seed and dt, the expert (PPO) −73.5
+# (../acrobot_gain_and_schedule/tabulate.py); InvertedPendulum's random rows are in runs.csv.
+ACRO_RANDOM, ACRO_EXPERT = -500.0, -73.5
 for base, new in PAIRS:
     params = sorted({p for (s, v, p) in ret if s == new})
     if not params:
@@ -54,6 +57,21 @@ for base, new in PAIRS:
             print(f"\n{LABEL[i]}: {', '.join(sorted(machines[setting]))}", end="")
     print()
     cross = machines[base] != machines[new]
+    if base.startswith("Acrobot"):
+        print(f"\nRelative (m − random) / (expert − random), random {ACRO_RANDOM:g}, expert {ACRO_EXPERT:g}; yes: above random + 2 SE.\n")
+        print("| deployment | setting | " + " | ".join(f"{p:g}" for p in params) + " |")
+        print("|---|---|" + "---|" * len(params))
+        for variant in ["mirror_policy", "plain"]:
+            for i, setting in enumerate([base, new, RERUN.get(base)]):
+                cells = []
+                for p in params:
+                    d = ret.get((setting, variant, p), {})
+                    if len(d) < 2:
+                        break
+                    m, se = mse(list(d.values()))
+                    cells.append(f"{(m - ACRO_RANDOM) / (ACRO_EXPERT - ACRO_RANDOM):.2f} ({'yes' if m - 2 * se > ACRO_RANDOM else 'no'})")
+                if len(cells) == len(params):
+                    print(f"| {variant} | {LABEL[i]} | " + " | ".join(cells) + " |")
     print("\nPaired, + mirror_states − without (same seeds and episodes" + (", different machines, so the runs"
           " differ from the first iteration on and the pairing shares only the seeds" if cross else "")
           + "): mean ± SE, seeds higher / seeds.\n")
