@@ -1,7 +1,8 @@
 """runs.csv of this folder: per (setting, variant, seed, param) the mean return of 10 episodes
 (seed 20000 + S). Settings with `redm.mirror_states` (session 58) and, for the paired comparison,
 the same files without it (session 57's rows in ../mirror_policy/runs.csv: the same seeds, the
-same machine). Variant `mirror_policy`: deployed with sac.mirror_policy; `plain`: the same weights
+same machine for InvertedPendulum; Acrobot's runs with the key ran on another one, whose reruns of
+the file without it are ACRO_BASE_DIR). Variant `mirror_policy`: deployed with sac.mirror_policy; `plain`: the same weights
 without it; `random`: the random policy on the same episodes.
 
     python3 collect.py IP_EXPERIMENT_DIR IP_PLAIN_DIR ACRO_DIR ACRO_MIRROR_DIR BINARY \
