@@ -394,9 +394,7 @@ impl RedmConfig {
         if field && !self.kinematic_prior {
             bail!("key `redm.restoring_stiffness`: the field's step is the kinematic prior's dt; set `redm.kinematic_prior = true` too");
         }
-        if self.mirror_states && task.mirror().is_none() {
-            bail!("key `redm.mirror_states`: task {task} has no mirror symmetry (Task::mirror: inverted-pendulum and acrobot have one); set it to false");
-        }
+        twin_mirrors(task, self)?;
         Ok(())
     }
 }
@@ -1438,7 +1436,7 @@ fn twin_mirrors(task: Task, cfg: &RedmConfig) -> Result<Vec<Mirror>> {
     let states = match (cfg.mirror_states, task.mirror()) {
         (false, _) => None,
         (true, Some(m)) => Some(m),
-        (true, None) => bail!("key `redm.mirror_states`: task {task} has no mirror symmetry"),
+        (true, None) => bail!("key `redm.mirror_states`: task {task} has no mirror symmetry (Task::mirror: inverted-pendulum and acrobot have one); set it to false"),
     };
     Ok(match (cfg.mirror_actions, states) {
         (false, None) => vec![],
