@@ -386,6 +386,11 @@ mod tests {
         assert!(n >= 8, "only {n} configs found");
         let r = Config::load(Some(&dir.join("inverted_pendulum_regret.toml")), &[]).unwrap();
         assert_eq!(r.redm.objective, crate::rehearsal::Objective::Regret);
+        // The MountainCar file is the setting its comment reports: the shipped file and three keys.
+        let flags = ["redm.objective=\"regret\"", "redm.lambda=1.0", "redm.policy_task_starts=0.5"].map(Override::set);
+        let shipped = Config::shipped(Task::MountainCar, &[]).unwrap();
+        assert_ne!(shipped, Config::shipped(Task::MountainCar, &flags).unwrap());
+        assert_eq!(Config::load(Some(&dir.join("mountain_car_regret.toml")), &[]).unwrap(), Config::shipped(Task::MountainCar, &flags).unwrap());
     }
 
     #[test]

@@ -29,9 +29,9 @@ pub struct ExperimentArgs {
     pub task_given: bool,
     /// finetune: the rehearsed run to start from (None: train one per seed).
     pub from: Option<std::path::PathBuf>,
-    /// `--config FILE`: the experiment runs that file's task with it instead of the shipped
-    /// `configs/<task>.toml`.
-    pub config_file: Option<std::path::PathBuf>,
+    /// `--config FILE` (repeatable, [`task_files`]): each file with the task it configures. The
+    /// experiment runs those tasks, each with its file instead of the shipped `configs/<task>.toml`.
+    pub config_files: Vec<(Task, PathBuf)>,
     /// limited-data / mismatch: only these rows (None: the paper's table). Subset sizes (0: the
     /// whole dataset), dataset kinds and algorithms.
     pub sizes: Option<Vec<usize>>,
@@ -68,13 +68,30 @@ impl ExperimentArgs {
 
     /// Where the configs come from, for the summaries.
     fn config_source(&self, shipped: &str) -> String {
-        self.config_file.as_ref().map_or_else(|| shipped.to_string(), |f| format!("`{}`", f.display()))
+        if self.config_files.is_empty() {
+            return shipped.to_string();
+        }
+        self.config_files.iter().map(|(_, f)| format!("`{}`", f.display())).collect::<Vec<_>>().join(", ")
     }
 
-    /// The config an experiment trains `task` with: `--config FILE` when given, else the task's
+    /// The tasks of a multi-task experiment: those of the `--config` files, else `--task`'s, else
+    /// the paper's `all`.
+    fn tasks(&self, config: &Config, all: &[Task]) -> Vec<Task> {
+        match (self.config_files.is_empty(), self.task_given) {
+            (false, _) => self.config_files.iter().map(|(t, _)| *t).collect(),
+            (true, true) => vec![config.run.task],
+            (true, false) => all.to_vec(),
+        }
+    }
+
+    fn file_of(&self, task: Task) -> Option<&Path> {
+        self.config_files.iter().find(|(t, _)| *t == task).map(|(_, f)| f.as_path())
+    }
+
+    /// The config an experiment trains `task` with: its `--config FILE` when given, else the task's
     /// shipped config; `overrides` on top (the task always set to `task`).
     fn task_base(&self, task: Task, overrides: &[Override]) -> Result<Config> {
-        match &self.config_file {
+        match self.file_of(task) {
             Some(file) => {
                 let mut ov = overrides.to_vec();
                 ov.push(Override::flag("task", "run.task", task.name()));
@@ -83,6 +100,41 @@ impl ExperimentArgs {
             None => Config::shipped(task, overrides),
         }
     }
+
+    /// The experiment-wide config as a one-task command would have it for `task`: its file's
+    /// (with the command line's overrides), else `config` (the first file's or the embedded
+    /// default). The zero-data experts train with its `[sac]`, so a table of several files caches
+    /// the experts that each file's table alone would.
+    fn task_config_or(&self, task: Task, config: &Config, overrides: &[Override]) -> Result<Config> {
+        self.file_of(task).map_or_else(|| Ok(config.clone()), |f| Config::load(Some(f), overrides))
+    }
+}
+
+/// The task each `--config` file configures (with the command line's overrides, so `--task`
+/// wins). Two files of one task are refused, so are files that disagree on what the experiment
+/// shares (its `[eval]` and `run.runs_dir`, `run.device`, `run.threads`): the table would depend
+/// on which file came first.
+pub fn task_files(files: &[PathBuf], overrides: &[Override]) -> Result<Vec<(Task, PathBuf)>> {
+    let mut out: Vec<(Task, PathBuf, Config)> = Vec::new();
+    for file in files {
+        let cfg = Config::load(Some(file), overrides)?;
+        if let Some((_, other, _)) = out.iter().find(|(t, _, _)| *t == cfg.run.task) {
+            bail!("--config {} and --config {} both configure task {} (an experiment trains each task with one file)", other.display(), file.display(), cfg.run.task);
+        }
+        if let Some((_, first, f)) = out.first() {
+            let shared = [
+                ("[eval]", f.eval != cfg.eval),
+                ("run.runs_dir", f.run.runs_dir != cfg.run.runs_dir),
+                ("run.device", f.run.device != cfg.run.device),
+                ("run.threads", f.run.threads != cfg.run.threads),
+            ];
+            if let Some((key, _)) = shared.iter().find(|(_, differs)| *differs) {
+                bail!("--config {} and --config {} set {key} differently; the experiment's tables and runs share it, so give it once (in both files or with --set)", first.display(), file.display());
+            }
+        }
+        out.push((cfg.run.task, file.clone(), cfg));
+    }
+    Ok(out.into_iter().map(|(t, f, _)| (t, f)).collect())
 }
 
 /// Holds an exclusive lock on `dir/.lock` until this process exits, so that no two `redm
@@ -111,6 +163,9 @@ pub fn run(name: &str, config: &Config, overrides: &[Override], args: &Experimen
     }
     if matches!(name, "sac-online" | "ppo-online" | "dynamics-fit") && (args.jobs > 1 || args.resume.is_some()) {
         bail!("--jobs and --resume are for the paper's tables (zero-data, ablation, limited-data, mismatch, finetune), not `{name}`");
+    }
+    if args.config_files.len() > 1 && !matches!(name, "zero-data" | "limited-data" | "mismatch") {
+        bail!("`{name}` trains one task: give one --config (several are for zero-data, limited-data and mismatch, one per task)");
     }
     match name {
         "sac-online" | "ppo-online" => online(name, config, args, device),
@@ -744,7 +799,7 @@ fn mean_over(series: &[Vec<f64>]) -> Vec<f64> {
 /// Paper Section 4.1 / Figure 1, 2, 11: ReDM trained once per env and seed without data,
 /// evaluated on all five parameter values, against the random policy and an online SAC expert.
 fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
-    let tasks: Vec<Task> = if args.task_given { vec![config.run.task] } else { vec![Task::InvertedPendulum, Task::MountainCar, Task::Acrobot] };
+    let tasks = args.tasks(config, &[Task::InvertedPendulum, Task::MountainCar, Task::Acrobot]);
     let mut exp_cfg = config.clone();
     exp_cfg.run.task = tasks[0];
     exp_cfg.run.seed = args.seeds[0];
@@ -762,7 +817,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
             runs.push(TrainJob { label, cfg: task_config(task, overrides, args, seed)?, dir: exp.path.join(task.name()).join(format!("seed_{seed}")) });
         }
         for &param in task.param().paper_values {
-            experts.push(Expert::new(config, task, param, args, &exp)?);
+            experts.push(Expert::new(&args.task_config_or(task, config, overrides)?, task, param, args, &exp)?);
         }
     }
     // The experts that are not cached train in the same queue, after the runs.
@@ -1069,7 +1124,7 @@ fn dataset(exp: &RunDir, task: Task, kind: crate::collect::Kind, base: &Config, 
 fn offline_experiment(name: &str, config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
     use crate::collect::{self, Kind as DataKind};
     let limited = name == "limited-data";
-    let tasks: Vec<Task> = if args.task_given { vec![config.run.task] } else { vec![Task::HalfCheetah, Task::Hopper] };
+    let tasks = args.tasks(config, &[Task::HalfCheetah, Task::Hopper]);
     let (kinds, sizes, eval_params): (Vec<DataKind>, Vec<usize>, Vec<f64>) = if limited {
         (vec![DataKind::Random], if args.quick { vec![200] } else { vec![200, 5000] }, vec![1.0])
     } else {

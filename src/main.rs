@@ -22,9 +22,10 @@ struct Cli {
 
 #[derive(Args)]
 struct Common {
-    /// TOML config file (see configs/); without it the embedded default is used.
+    /// TOML config file (see configs/); without it the embedded default is used. `redm experiment`
+    /// takes one per task (repeat the flag), e.g. the zero-data table's three tasks.
     #[arg(long, global = true, value_name = "FILE")]
-    config: Option<PathBuf>,
+    config: Vec<PathBuf>,
     /// Override a config key, e.g. `--set run.seed=3` (repeatable, applied in order after --config);
     /// `--set ppo.target_kl=` (nothing after `=`) removes an optional key.
     #[arg(long = "set", global = true, value_name = "SECTION.KEY=VALUE")]
@@ -351,10 +352,13 @@ fn real_main(cli: Cli) -> Result<()> {
     }
     // A resumed run continues with the configuration it was started with; fine-tuning starts from
     // the rehearsed run's unless --config names another.
+    if common.config.len() > 1 && !matches!(cli.command, Command::Experiment { .. }) {
+        bail!("--config is given {} times; only `redm experiment` takes several (one per task)", common.config.len());
+    }
     let config_file = match &cli.command {
         Command::Train { resume: Some(dir), .. } => Some(dir.join("config.toml")),
-        Command::Finetune { rehearsed, .. } => common.config.clone().or_else(|| Some(rehearsed.join("config.toml"))),
-        _ => common.config.clone(),
+        Command::Finetune { rehearsed, .. } => common.config.first().cloned().or_else(|| Some(rehearsed.join("config.toml"))),
+        _ => common.config.first().cloned(),
     };
     let mut config = Config::load(config_file.as_deref(), &ov)?;
     // `redm train --task T` without --config trains with T's shipped config (configs/<task>.toml).
@@ -562,7 +566,9 @@ fn real_main(cli: Cli) -> Result<()> {
         }
         Command::Experiment { name, seeds, steps, eval_every, quick, from, sizes, kinds, algos, jobs, resume, .. } => {
             let seeds = list("--seeds", Some(&seeds))?.unwrap_or_default();
-            // With --config the experiment runs that file's task (or --task's) with it.
+            // With --config the experiment runs that file's task (or --task's) with it; with several,
+            // each file's task with that file.
+            let config_files = redm::experiments::task_files(&common.config, &ov)?;
             let args = redm::experiments::ExperimentArgs {
                 seeds,
                 steps,
@@ -570,7 +576,7 @@ fn real_main(cli: Cli) -> Result<()> {
                 quick,
                 task_given: task_given || config_file.is_some(),
                 from,
-                config_file: config_file.clone(),
+                config_files,
                 sizes: list("--sizes", sizes.as_ref())?,
                 kinds: list("--kinds", kinds.as_ref())?,
                 algos: list("--algos", algos.as_ref())?,

@@ -377,6 +377,22 @@ fn quick_zero_data_experiment_writes_table_and_figures() {
     assert!(std::fs::read_to_string(second.join("summary.md")).unwrap().contains("mine.toml"));
     let expert_col = |csv: &str| -> Vec<String> { csv.lines().skip(1).map(|l| l.split(',').nth(6).unwrap().to_string()).collect() };
     assert_eq!(expert_col(&csv), expert_col(&std::fs::read_to_string(second.join("zero_data.csv")).unwrap()));
+    // One file per task: each task trains with its own file, in the files' order, and each task's
+    // experts are those of its file's table alone (the pendulum's come from the cache again).
+    std::fs::write(d.path().join("acro.toml"), "[run]\ntask = \"acrobot\"\n\n[redm]\nlambda = 0.375\n").unwrap();
+    let o = redm(&["experiment", "zero-data", "--config", "acro.toml", "--config", "mine.toml", "--quick", "--quiet", "--set", "redm.e_total=1"], d.path());
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(text(&o).matches("inverted-pendulum/expert-cache").count(), 5, "{}", text(&o));
+    let third = std::fs::read_dir(d.path().join("runs/acrobot/experiment-zero-data")).unwrap().next().unwrap().unwrap().path();
+    let used = |task: &str| std::fs::read_to_string(third.join(task).join("seed_0/config.toml")).unwrap();
+    assert!(used("acrobot").contains("lambda = 0.375") && used("acrobot").contains("task = \"acrobot\""), "{}", used("acrobot"));
+    assert!(used("inverted-pendulum").contains("lambda = 0.125") && used("inverted-pendulum").contains("e_total = 1"), "{}", used("inverted-pendulum"));
+    let table = std::fs::read_to_string(third.join("zero_data.csv")).unwrap();
+    let tasks: Vec<&str> = table.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(tasks, [["acrobot"; 5], ["inverted-pendulum"; 5]].concat(), "{table}");
+    assert_eq!(expert_col(&csv), expert_col(&table)[5..]);
+    let summary = std::fs::read_to_string(third.join("summary.md")).unwrap();
+    assert!(summary.contains("`acro.toml`, `mine.toml`"), "{summary}");
 }
 
 /// `--jobs 2` trains the seeds' runs side by side as separate `redm train` processes: the table
