@@ -710,13 +710,53 @@ fn eval_context_policy(sac: &crate::rl::sac::Sac, task: Task, param: f64, episod
     evaluate(&mut env, &mut ContextActor::new(sac, task, device), episodes, seed)
 }
 
-/// The online-SAC expert of `task` at `param` in a zero-data table: read from the cache
-/// `<runs_dir>/<task>/expert-cache/` where an identical expert (same SAC config, env parameter,
-/// steps, evaluation episodes, seed and redm version) was trained before, or trained as a
-/// `redm expert` job into `dir`: experts do not depend on anything ReDM does, and five of them
-/// cost ~25 min per zero-data table on 2 cores.
+/// The online learner of a zero-data expert (`redm expert --learner`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Learner {
+    Sac,
+    Ppo,
+}
+
+impl Learner {
+    pub fn name(self) -> &'static str {
+        match self {
+            Learner::Sac => "sac",
+            Learner::Ppo => "ppo",
+        }
+    }
+
+    /// Each task's expert and its env steps: the building-block SAC where it solves the task in
+    /// the budget; PPO on Acrobot, whose -1-per-step reward SAC does not escape in 50k steps (every
+    /// training episode -500, as the random policy, at dt 0.15 and 0.2; session 63) while 200k PPO
+    /// steps (~2 min) swing up in 118 steps at dt 0.15.
+    fn of(task: Task) -> (Learner, i64) {
+        match task {
+            Task::InvertedPendulum => (Learner::Sac, 30_000),
+            Task::Acrobot => (Learner::Ppo, 200_000),
+            _ => (Learner::Sac, 50_000),
+        }
+    }
+}
+
+impl std::str::FromStr for Learner {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Learner> {
+        match s {
+            "sac" => Ok(Learner::Sac),
+            "ppo" => Ok(Learner::Ppo),
+            other => bail!("unknown learner `{other}`; expected sac or ppo"),
+        }
+    }
+}
+
+/// The online expert of `task` at `param` in a zero-data table ([`Learner::of`]): read from the
+/// cache `<runs_dir>/<task>/expert-cache/` where an identical expert (same learner and its config,
+/// env parameter, steps, evaluation episodes, seed and redm version) was trained before, or
+/// trained as a `redm expert` job into `dir`: experts do not depend on anything ReDM does, and
+/// five of them cost ~25 min per zero-data table on 2 cores.
 struct Expert {
     cfg: Config,
+    learner: Learner,
     steps: i64,
     dir: PathBuf,
     file: PathBuf,
@@ -726,7 +766,8 @@ struct Expert {
 
 impl Expert {
     fn new(config: &Config, task: Task, param: f64, args: &ExperimentArgs, exp: &RunDir) -> Result<Expert> {
-        let steps = if args.quick { 1_000 } else { match task { Task::InvertedPendulum => 30_000, _ => 50_000 } };
+        let (learner, steps) = Learner::of(task);
+        let steps = if args.quick { 1_000 } else { steps };
         let mut cfg = config.clone();
         cfg.run.task = task;
         cfg.run.param = Some(param);
@@ -734,24 +775,35 @@ impl Expert {
         cfg.eval.episodes = if args.quick { 1 } else { config.eval.episodes };
         if args.quick {
             cfg.sac.learning_starts = 500;
+            cfg.ppo.rollout_steps = cfg.ppo.rollout_steps.min(512);
         }
         // "seeded": trained from seed_everything(seed), as `redm experiment sac-online` trains;
         // experts cached before were trained from whatever state the table's runs had left the
-        // generators in.
-        let key = json!({"sac": cfg.sac, "task": task.name(), "param": param, "steps": steps, "episodes": cfg.eval.episodes, "seed": cfg.run.seed, "seeded": true, "redm": env!("CARGO_PKG_VERSION")});
+        // generators in. SAC experts keep the key they had before PPO ones existed.
+        let mut key = json!({"task": task.name(), "param": param, "steps": steps, "episodes": cfg.eval.episodes, "seed": cfg.run.seed, "seeded": true, "redm": env!("CARGO_PKG_VERSION")});
+        match learner {
+            Learner::Sac => key["sac"] = json!(cfg.sac),
+            Learner::Ppo => (key["learner"], key["ppo"]) = (json!("ppo"), json!(cfg.ppo)),
+        }
         let (file, cached) = run::cache_entry(&config.run.runs_dir, task.name(), "expert", &format!("{param}_s{}_", cfg.run.seed), &key);
         let cached = cached.context("delete it to retrain")?.and_then(|c| c["final_eval_mean"].as_f64());
         if let Some(r) = cached {
             eprintln!("expert {task} {param}: {r:.1} from {}", file.display());
         }
-        Ok(Expert { cfg, steps, dir: exp.path.join(task.name()).join(format!("expert_{param}")), file, key, cached })
+        Ok(Expert { cfg, learner, steps, dir: exp.path.join(task.name()).join(format!("expert_{param}")), file, key, cached })
     }
 
     /// The `redm expert` job that trains it (None when cached).
     fn job(&self) -> Result<Option<Job>> {
         let label = format!("expert {} {}", self.cfg.run.task, self.cfg.run.param.unwrap_or(f64::NAN));
         let progress = Progress { file: "episodes.csv", column: "env_step", total: self.steps as u64, unit: "env steps" };
-        self.cached.is_none().then(|| Job::new(&label, &self.cfg, &self.dir, &["expert", "--steps", &self.steps.to_string()], false, progress)).transpose()
+        let steps = self.steps.to_string();
+        // SAC, the flag's default, keeps the command (and so `--resume`) of experts from before PPO.
+        let mut command = vec!["expert", "--steps", &steps];
+        if self.learner != Learner::Sac {
+            command.extend(["--learner", self.learner.name()]);
+        }
+        self.cached.is_none().then(|| Job::new(&label, &self.cfg, &self.dir, &command, false, progress)).transpose()
     }
 
     /// Its final return: cached, or read from its job's `report.json` (and cached then).
@@ -769,13 +821,16 @@ impl Expert {
     }
 }
 
-/// `redm expert` (the job of [`Expert`]): the building-block SAC trained online on `config`'s
-/// task at `run.param` for `steps` env steps from `seed_everything(run.seed)`, evaluated once at
-/// the end over `eval.episodes` episodes; writes `report.json` into `dir`.
-pub fn train_expert(config: &Config, steps: i64, dir: &RunDir, device: Device) -> Result<OnlineReport> {
+/// `redm expert` (the job of [`Expert`]): the building-block SAC or PPO trained online on
+/// `config`'s task at `run.param` for `steps` env steps from `seed_everything(run.seed)`, evaluated
+/// once at the end over `eval.episodes` episodes; writes `report.json` into `dir`.
+pub fn train_expert(config: &Config, learner: Learner, steps: i64, dir: &RunDir, device: Device) -> Result<OnlineReport> {
     let spec = OnlineSpec { task: config.run.task, param: config.run.param, total_steps: steps, eval_every: steps, eval_episodes: config.eval.episodes, threshold: None, seed: config.run.seed, device };
     run::seed_everything(spec.seed);
-    let report = sac::train_online(&spec, &config.sac, dir)?.1;
+    let report = match learner {
+        Learner::Sac => sac::train_online(&spec, &config.sac, dir)?.1,
+        Learner::Ppo => ppo::train_online(&spec, &config.ppo, dir)?,
+    };
     write_json(&dir.path.join("report.json"), &serde_json::to_value(&report)?)?;
     Ok(report)
 }
@@ -861,15 +916,18 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
             let expert = expert_returns.next().expect("one expert per task and parameter");
             let (rm, rs) = mean_std(&redm[i]);
             let (qm, qs) = mean_std(&randoms);
-            let rel = (rm - qm) / (expert - qm);
             let k = (args.seeds.len() as f64).sqrt();
+            // An expert that is not above the random policy (by 2 SE of its mean) leaves nothing to
+            // score against: 0/0 or an arbitrarily large ratio, so no number.
+            let rel = if expert > qm + 2.0 * qs / k { (rm - qm) / (expert - qm) } else { f64::NAN };
             let beats = rm - qm > 2.0 * ((rs / k).powi(2) + (qs / k).powi(2)).sqrt();
             // Paired by seed (both evaluated on the episodes of seed + 20000): a heavy-tailed
             // spread over seeds can fail the 2-SE test on the mean while every seed is above.
             let above = redm[i].iter().zip(&randoms).filter(|(r, q)| r > q).count();
             let per_seed = |sep: &str| redm[i].iter().map(|r| format!("{r:.1}")).collect::<Vec<_>>().join(sep);
             csv += &format!("{},{param},{rm},{rs},{qm},{qs},{expert},{rel},{beats},{above},{},{}\n", task.name(), args.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(";"), per_seed(";"));
-            md += &format!("| {task} | {} = {param} | {rm:.1} ± {rs:.1} | {qm:.1} ± {qs:.1} | {expert:.1} | {rel:.2} | {} | {above}/{} | {} |\n", p.name, if beats { "yes" } else { "no" }, args.seeds.len(), per_seed(" / "));
+            let rel_cell = if rel.is_nan() { "n/a (expert not above random)".to_string() } else { format!("{rel:.2}") };
+            md += &format!("| {task} | {} = {param} | {rm:.1} ± {rs:.1} | {qm:.1} ± {qs:.1} | {expert:.1} | {rel_cell} | {} | {above}/{} | {} |\n", p.name, if beats { "yes" } else { "no" }, args.seeds.len(), per_seed(" / "));
             rel_series.push(rel);
         }
         fig1.push(json!({"label": task.name(), "x": (1..=p.paper_values.len()).collect::<Vec<_>>(), "y": rel_series}));

@@ -177,6 +177,9 @@ enum Command {
         /// Env steps; one evaluation at the end.
         #[arg(long)]
         steps: i64,
+        /// The online learner: sac or ppo.
+        #[arg(long, default_value = "sac")]
+        learner: redm::experiments::Learner,
         #[arg(long, value_name = "DIR")]
         run_dir: PathBuf,
     },
@@ -494,9 +497,9 @@ fn real_main(cli: Cli) -> Result<()> {
             println!("trained {} candidate models in {:.0} s; run directory {} (TorchScript policy in export/)", trained.models.len(), t0.elapsed().as_secs_f64(), trained.run.path.display());
             Ok(())
         }
-        Command::Expert { steps, run_dir, .. } => {
+        Command::Expert { steps, learner, run_dir, .. } => {
             let dir = RunDir::at(run_dir, &config, "expert")?;
-            let report = redm::experiments::train_expert(&config, steps, &dir, device)?;
+            let report = redm::experiments::train_expert(&config, learner, steps, &dir, device)?;
             println!("expert {} at {:?}: final eval {:.1}; run directory {}", config.run.task, config.run.param, report.final_eval_mean, dir.path.display());
             Ok(())
         }

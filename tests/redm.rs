@@ -391,6 +391,16 @@ fn quick_zero_data_experiment_writes_table_and_figures() {
     let tasks: Vec<&str> = table.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
     assert_eq!(tasks, [["acrobot"; 5], ["inverted-pendulum"; 5]].concat(), "{table}");
     assert_eq!(expert_col(&csv), expert_col(&table)[5..]);
+    // The relative score is left out where the expert (Acrobot's is PPO's, here 1000 steps) is not
+    // above the random policy: there is nothing to score against.
+    for l in table.lines().skip(1) {
+        let c: Vec<&str> = l.split(',').collect();
+        let (random, random_std, expert, rel) = (c[4].parse::<f64>().unwrap(), c[5].parse::<f64>().unwrap(), c[6].parse::<f64>().unwrap(), c[7].parse::<f64>().unwrap());
+        let se = random_std / (c[10].split(';').count() as f64).sqrt();
+        assert_eq!(rel.is_nan(), expert <= random + 2.0 * se, "{l}");
+    }
+    let record: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(third.join("acrobot/expert_0.2/job.json")).unwrap()).unwrap();
+    assert!(record["args"].to_string().contains(r#""--learner","ppo""#), "{record}");
     let summary = std::fs::read_to_string(third.join("summary.md")).unwrap();
     assert!(summary.contains("`acro.toml`, `mine.toml`"), "{summary}");
 }
