@@ -860,7 +860,7 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
     exp_cfg.run.seed = args.seeds[0];
     let exp = args.dir(&exp_cfg, "experiment-zero-data")?;
     let mut csv = String::from("task,param,redm_mean,redm_std,random_mean,random_std,expert,relative,beats_random_2se,seeds_above_random,seeds,redm_per_seed\n");
-    let mut md = String::from("| task | parameter | ReDM | random | expert (SAC online) | relative score | ReDM > random + 2 SE | seeds above random | ReDM per seed |\n|---|---|---|---|---|---|---|---|---|\n");
+    let mut md = String::from("| task | parameter | ReDM | random | expert (online) | relative score | ReDM > random + 2 SE | seeds above random | ReDM per seed |\n|---|---|---|---|---|---|---|---|---|\n");
     let (mut fig1, mut fig2, mut fig11) = (vec![], vec![], vec![]);
     let mut runs_md = String::from("| task | seed | training wall time (s) | peak RSS (MiB) |\n|---|---|---|---|\n");
     let start = Instant::now();
@@ -933,13 +933,19 @@ fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, dev
         fig1.push(json!({"label": task.name(), "x": (1..=p.paper_values.len()).collect::<Vec<_>>(), "y": rel_series}));
     }
     let wall = start.elapsed().as_secs_f64();
+    let expert_learners = tasks
+        .iter()
+        .filter_map(|&t| experts.iter().find(|e| e.cfg.run.task == t).map(|e| format!("{} on {t}, {} env steps", e.learner.name().to_uppercase(), e.steps)))
+        .collect::<Vec<_>>()
+        .join("; ");
     md = format!(
-        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: SAC online on each true env (seed {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nEach run (`redm train`) and each expert not in the cache (`redm expert`) is a process of its own, {} at a time; the {} runs and {} experts took {training_wall:.0} s{}. Peak RSS is each run's high-water mark (Linux VmHWM, `peak_rss_mib` of its `iteration.csv`).\n\n{runs_md}",
+        "# Zero-data ReDM (paper Section 4.1)\n\nSeeds {:?}; each ReDM run trained once per env and seed with the config {}{}, never seeing the parameter, then evaluated with {} deterministic episodes per parameter. Random: uniform actions, same episodes. Expert: trained online on each true env (seed {}; {}). Relative score = (ReDM - random) / (expert - random). Wall time {wall:.0} s.\n\n{md}\n## Runs\n\nEach run (`redm train`) and each expert not in the cache (`redm expert`) is a process of its own, {} at a time; the {} runs and {} experts took {training_wall:.0} s{}. Peak RSS is each run's high-water mark (Linux VmHWM, `peak_rss_mib` of its `iteration.csv`).\n\n{runs_md}",
         args.seeds,
         args.config_source("`configs/<task>.toml`"),
         if args.quick { " (quick settings)" } else { "" },
         if args.quick { 1 } else { config.eval.episodes },
         args.seeds[0],
+        expert_learners,
         args.jobs,
         runs.len(),
         jobs.len() - runs.len(),
