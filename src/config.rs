@@ -188,6 +188,9 @@ impl Config {
         }
         self.redm.validate(self.run.task)?;
         self.ppo.validate("ppo")?;
+        if self.sac.warmup_hold == 0 {
+            bail!("key `sac.warmup_hold`: expected at least 1 step, got 0");
+        }
         let o = &self.offline;
         if !(0.0..=1.0).contains(&o.real_ratio) {
             bail!("key `offline.real_ratio`: expected a fraction in [0, 1], got {}", o.real_ratio);

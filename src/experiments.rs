@@ -725,15 +725,20 @@ impl Learner {
         }
     }
 
-    /// Each task's expert and its env steps: the building-block SAC where it solves the task in
-    /// the budget; PPO on Acrobot, whose -1-per-step reward SAC does not escape in 50k steps (every
-    /// training episode -500, as the random policy, at dt 0.15 and 0.2; session 63) while 200k PPO
-    /// steps (~2 min) swing up in 118 steps at dt 0.15.
-    fn of(task: Task) -> (Learner, i64) {
+    /// Each task's expert: its learner, env steps and (SAC) `warmup_hold`. The building-block SAC
+    /// where it solves the task in the budget; on MountainCar with its warm-up actions held for 30
+    /// steps, since with i.i.d. ones SAC (and 200k steps of PPO) learns to idle at coef 2.0 and
+    /// never reaches the goal, while held ones reach it in the warm-up and SAC then scores ~94 from
+    /// its 15th episode on; PPO on Acrobot, whose -1-per-step reward SAC does not escape in 50k
+    /// steps (every training episode -500, as the random policy, at dt 0.15 and 0.2) while 200k
+    /// PPO steps (~2 min) swing up in 118 steps at dt 0.15 (session 63,
+    /// results/zero_data_table_s63/).
+    fn of(task: Task) -> (Learner, i64, u64) {
         match task {
-            Task::InvertedPendulum => (Learner::Sac, 30_000),
-            Task::Acrobot => (Learner::Ppo, 200_000),
-            _ => (Learner::Sac, 50_000),
+            Task::InvertedPendulum => (Learner::Sac, 30_000, 1),
+            Task::MountainCar => (Learner::Sac, 50_000, 30),
+            Task::Acrobot => (Learner::Ppo, 200_000, 1),
+            _ => (Learner::Sac, 50_000, 1),
         }
     }
 }
@@ -766,9 +771,10 @@ struct Expert {
 
 impl Expert {
     fn new(config: &Config, task: Task, param: f64, args: &ExperimentArgs, exp: &RunDir) -> Result<Expert> {
-        let (learner, steps) = Learner::of(task);
+        let (learner, steps, warmup_hold) = Learner::of(task);
         let steps = if args.quick { 1_000 } else { steps };
         let mut cfg = config.clone();
+        cfg.sac.warmup_hold = warmup_hold;
         cfg.run.task = task;
         cfg.run.param = Some(param);
         cfg.run.seed = args.seeds[0];
@@ -779,7 +785,7 @@ impl Expert {
         }
         // "seeded": trained from seed_everything(seed), as `redm experiment sac-online` trains;
         // experts cached before were trained from whatever state the table's runs had left the
-        // generators in. SAC experts keep the key they had before PPO ones existed.
+        // generators in.
         let mut key = json!({"task": task.name(), "param": param, "steps": steps, "episodes": cfg.eval.episodes, "seed": cfg.run.seed, "seeded": true, "redm": env!("CARGO_PKG_VERSION")});
         match learner {
             Learner::Sac => key["sac"] = json!(cfg.sac),

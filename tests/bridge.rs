@@ -235,3 +235,35 @@ assert same < {tol} and wrong > 0.1, ("{id}", same, wrong)
         .unwrap();
     }
 }
+
+/// Online SAC's warm-up holds each uniform random action for `sac.warmup_hold` steps and redraws
+/// it at every episode start; 1 draws a new action every step (CleanRL's warm-up).
+#[test]
+fn sac_warmup_holds_each_random_action() {
+    use redm::config::Config;
+    use redm::rl::{sac, OnlineSpec};
+    struct Actions(Vec<(f32, u64)>, u64);
+    impl sac::OnlineObserver for Actions {
+        fn step(&mut self, _obs: &[f32], action: &[f32], step: &redm::gym::Step) -> anyhow::Result<()> {
+            self.0.push((action[0], self.1));
+            self.1 = if step.done() { 0 } else { self.1 + 1 };
+            Ok(())
+        }
+    }
+    for hold in [1u64, 7] {
+        let d = tempfile::tempdir().unwrap();
+        let mut config = Config::default();
+        config.run.task = Task::MountainCar;
+        config.sac = sac::SacConfig { hidden: vec![8, 8], learning_starts: 1100, warmup_hold: hold, ..Default::default() };
+        let run = redm::run::RunDir::at(d.path().join("run"), &config, "sac").unwrap();
+        let spec = OnlineSpec { task: Task::MountainCar, param: None, total_steps: 1100, eval_every: 1100, eval_episodes: 1, threshold: None, seed: 3, device: tch::Device::Cpu };
+        let mut seen = Actions(Vec::new(), 0);
+        sac::train_online_with(&spec, &config.sac, &run, &mut seen).unwrap();
+        // MountainCar's episodes end at 999 steps (or at the goal): 1100 steps cross an episode start.
+        assert!(seen.0.iter().filter(|(_, t)| *t == 0).count() >= 2);
+        for w in seen.0.windows(2) {
+            let ((a, _), (b, t)) = (w[0], w[1]);
+            assert_eq!(a == b, t % hold != 0, "hold {hold}: {a} then {b} at episode step {t}");
+        }
+    }
+}

@@ -42,6 +42,11 @@ pub struct SacConfig {
     pub policy_delay: u64,
     /// Environment steps with uniform random actions before learning starts.
     pub learning_starts: i64,
+    /// Online training: each warm-up action is held for this many env steps (redrawn at every
+    /// episode start). 1 = CleanRL's i.i.d. actions. Not in SAC: held actions explore like a
+    /// bang-bang controller, which reaches MountainCar's goal at coef 2.0 where i.i.d. ones never
+    /// do (results/zero_data_table_s63/).
+    pub warmup_hold: u64,
     pub buffer_size: i64,
     /// Tune α (from 1) towards the target entropy -|A|; otherwise α stays at `alpha`.
     pub autotune: bool,
@@ -71,6 +76,7 @@ impl Default for SacConfig {
             tau: 0.005,
             policy_delay: 2,
             learning_starts: 5000,
+            warmup_hold: 1,
             buffer_size: 1_000_000,
             autotune: true,
             alpha: 0.2,
@@ -438,7 +444,7 @@ pub trait OnlineObserver {
 impl OnlineObserver for () {}
 
 /// Online SAC through the bridge (CleanRL's loop: uniform random actions for `learning_starts`
-/// steps, then one update per env step). Evaluates the deterministic policy every `eval_every`
+/// steps, each held for `warmup_hold` steps, then one update per env step). Evaluates the deterministic policy every `eval_every`
 /// steps, writes metrics as it goes and the final checkpoint to `checkpoints/sac.safetensors`.
 pub fn train_online(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir) -> Result<(Sac, OnlineReport)> {
     train_online_with(spec, cfg, run, &mut ())
@@ -464,9 +470,13 @@ pub fn train_online_with(spec: &OnlineSpec, cfg: &SacConfig, run: &RunDir, obser
     let (mut ep_ret, mut ep_len, mut episodes) = (0.0, 0, 0);
     let mut last = SacStats::default();
     let mut learn_time = 0.0;
+    let mut held: Vec<f32> = Vec::new();
     for step in 1..=spec.total_steps {
         let action: Vec<f32> = if step <= cfg.learning_starts {
-            (0..a).map(|_| rng.random_range(-bound..=bound) as f32).collect()
+            if ep_len % cfg.warmup_hold == 0 {
+                held = (0..a).map(|_| rng.random_range(-bound..=bound) as f32).collect();
+            }
+            held.clone()
         } else {
             Vec::try_from(sac.act(&row(&obs), None, false).view([-1]))?
         };
