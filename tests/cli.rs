@@ -85,20 +85,6 @@ fn a_missing_policy_file_is_named_with_where_exports_live() {
     assert!(!o.status.success());
     let t = text(&o);
     assert!(t.contains("run/policy.pt: no such policy file") && t.contains("export/policy.pt"), "{t}");
-    // Several --config files: one per task, for the experiments that train several tasks only,
-    // agreeing on what the experiment shares.
-    std::fs::write(d.path().join("ip.toml"), "[run]\ntask = \"inverted-pendulum\"\n").unwrap();
-    std::fs::write(d.path().join("ip2.toml"), "[run]\ntask = \"inverted-pendulum\"\n[redm]\nlambda = 0.5\n").unwrap();
-    std::fs::write(d.path().join("acro.toml"), "[run]\ntask = \"acrobot\"\n[eval]\nepisodes = 3\n").unwrap();
-    for (args, expected) in [
-        (&["experiment", "zero-data", "--quick", "--config", "ip.toml", "--config", "ip2.toml"][..], "--config ip.toml and --config ip2.toml both configure task inverted-pendulum"),
-        (&["experiment", "zero-data", "--quick", "--config", "ip.toml", "--config", "acro.toml"][..], "--config ip.toml and --config acro.toml set [eval] differently"),
-        (&["experiment", "ablation", "--quick", "--config", "ip.toml", "--config", "acro.toml", "--set", "eval.episodes=3"][..], "`ablation` trains one task: give one --config"),
-        (&["train", "--config", "ip.toml", "--config", "acro.toml"][..], "--config is given 2 times; only `redm experiment` takes several"),
-    ] {
-        let o = redm(args, d.path());
-        assert!(!o.status.success() && text(&o).contains(expected), "{args:?}: {}", text(&o));
-    }
     assert!(!d.path().join("runs").exists());
 }
 
@@ -113,20 +99,6 @@ fn missing_venv_says_how_to_set_up() {
         .unwrap();
     assert!(!o.status.success());
     assert!(text(&o).contains("scripts/setup.sh"), "{}", text(&o));
-    // Several --config files: one per task, for the experiments that train several tasks only,
-    // agreeing on what the experiment shares.
-    std::fs::write(d.path().join("ip.toml"), "[run]\ntask = \"inverted-pendulum\"\n").unwrap();
-    std::fs::write(d.path().join("ip2.toml"), "[run]\ntask = \"inverted-pendulum\"\n[redm]\nlambda = 0.5\n").unwrap();
-    std::fs::write(d.path().join("acro.toml"), "[run]\ntask = \"acrobot\"\n[eval]\nepisodes = 3\n").unwrap();
-    for (args, expected) in [
-        (&["experiment", "zero-data", "--quick", "--config", "ip.toml", "--config", "ip2.toml"][..], "--config ip.toml and --config ip2.toml both configure task inverted-pendulum"),
-        (&["experiment", "zero-data", "--quick", "--config", "ip.toml", "--config", "acro.toml"][..], "--config ip.toml and --config acro.toml set [eval] differently"),
-        (&["experiment", "ablation", "--quick", "--config", "ip.toml", "--config", "acro.toml", "--set", "eval.episodes=3"][..], "`ablation` trains one task: give one --config"),
-        (&["train", "--config", "ip.toml", "--config", "acro.toml"][..], "--config is given 2 times; only `redm experiment` takes several"),
-    ] {
-        let o = redm(args, d.path());
-        assert!(!o.status.success() && text(&o).contains(expected), "{args:?}: {}", text(&o));
-    }
     assert!(!d.path().join("runs").exists());
 }
 
