@@ -218,10 +218,8 @@ fn online(name: &str, config: &Config, args: &ExperimentArgs, device: Device) ->
         run::seed_everything(seed);
         let dir = exp.child(&format!("seed_{seed}"))?;
         let spec = OnlineSpec { task, param: config.run.param, total_steps: total, eval_every, eval_episodes: config.eval.episodes, threshold: thr, seed, device };
-        let report = match name {
-            "sac-online" => sac::train_online(&spec, &cfg.sac, &dir)?.1,
-            _ => ppo::train_online(&spec, &cfg.ppo, &dir)?,
-        };
+        let learner = if name == "sac-online" { Learner::Sac } else { Learner::Ppo };
+        let report = learner.train_online(&spec, &cfg, &dir)?;
         eprintln!("{name} {task} seed {seed}: final eval {:.1} ± {:.1}, best {:.1}, {:.0} s", report.final_eval_mean, report.final_eval_std, report.best_eval_mean, report.wall_s);
         let (x, y) = run::stream_xy(&dir.path, "eval", "env_step", "eval_return_mean")?;
         series.push(json!({"label": format!("seed {seed}"), "x": x, "y": y}));
@@ -741,6 +739,14 @@ impl Learner {
             _ => (Learner::Sac, 50_000, 1),
         }
     }
+
+    /// The building-block learner trained online with its section of `config` (`[sac]`, `[ppo]`).
+    fn train_online(self, spec: &OnlineSpec, config: &Config, dir: &RunDir) -> Result<OnlineReport> {
+        match self {
+            Learner::Sac => Ok(sac::train_online(spec, &config.sac, dir)?.1),
+            Learner::Ppo => ppo::train_online(spec, &config.ppo, dir),
+        }
+    }
 }
 
 impl std::str::FromStr for Learner {
@@ -833,10 +839,7 @@ impl Expert {
 pub fn train_expert(config: &Config, learner: Learner, steps: i64, dir: &RunDir, device: Device) -> Result<OnlineReport> {
     let spec = OnlineSpec { task: config.run.task, param: config.run.param, total_steps: steps, eval_every: steps, eval_episodes: config.eval.episodes, threshold: None, seed: config.run.seed, device };
     run::seed_everything(spec.seed);
-    let report = match learner {
-        Learner::Sac => sac::train_online(&spec, &config.sac, dir)?.1,
-        Learner::Ppo => ppo::train_online(&spec, &config.ppo, dir)?,
-    };
+    let report = learner.train_online(&spec, config, dir)?;
     write_json(&dir.path.join("report.json"), &serde_json::to_value(&report)?)?;
     Ok(report)
 }
@@ -858,7 +861,8 @@ fn mean_over(series: &[Vec<f64>]) -> Vec<f64> {
 }
 
 /// Paper Section 4.1 / Figure 1, 2, 11: ReDM trained once per env and seed without data,
-/// evaluated on all five parameter values, against the random policy and an online SAC expert.
+/// evaluated on all five parameter values, against the random policy and an online expert
+/// ([`Learner::of`]).
 fn zero_data(config: &Config, overrides: &[Override], args: &ExperimentArgs, device: Device) -> Result<()> {
     let tasks = args.tasks(config, &[Task::InvertedPendulum, Task::MountainCar, Task::Acrobot]);
     let mut exp_cfg = config.clone();
